@@ -1,0 +1,1 @@
+"""Benchmark commands (not timed tests): measure, print, compare ratios within one run."""

@@ -1,0 +1,200 @@
+"""The ``capcli`` command line: one thin function per command that parses and calls.
+
+Heavy imports (torch, pandas, hydra) happen inside commands so ``capcli --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from capcli import __version__
+from capcli.errors import UserError
+
+app = typer.Typer(
+    help="Train, evaluate and report heterogeneous multi-robot policies (capability awareness & communication).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+bench_app = typer.Typer(help="Benchmarks (throughput on this machine).", no_args_is_help=True)
+store_app = typer.Typer(help="Maintenance of the result store.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+app.add_typer(store_app, name="store")
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"capcli {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """capcli: experiment orchestration with a result store."""
+
+
+def user_errors(fn):
+    """Turn a ``UserError`` raised by the work behind a command into one message and exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except UserError as err:
+            _fail(str(err), err.exit_code)
+
+    return wrapper
+
+
+def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]:
+    if text is None:
+        return None
+    try:
+        values = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise UserError(f"{what} must be comma-separated integers like 3,4,5, got {text!r}") from None
+    if not values or any(v <= 0 for v in values):
+        raise UserError(f"{what} must be positive integers like 3,4,5, got {text!r}")
+    return values
+
+
+# --- train / runs ------------------------------------------------------------------------
+
+
+@app.command(context_settings={"allow_extra_args": False})
+@user_errors
+def train(
+    overrides: Optional[list[str]] = typer.Argument(None, help="Hydra overrides, e.g. env=hsn,hmt arch=ca_mlp,ca_cc_gnn seed=0,1,2 experiment=smoke hydra/launcher=joblib"),
+    multirun: bool = typer.Option(False, "--multirun", "-m", help="Run every combination (implied by a comma list)."),
+    force: bool = typer.Option(False, "--force", help="Retrain runs that are done, failed or corrupt from scratch."),
+    cfg: Optional[str] = typer.Option(None, "--cfg", help="Print the composed config (job, hydra or all) and exit."),
+) -> None:
+    """Train a sweep of env x architecture x seed into the result store (skips done runs, resumes partial ones)."""
+    from capcli.sweep import train_command
+
+    code = train_command(overrides or [], multirun=multirun, force=force, cfg_only=cfg)
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command()
+@user_errors
+def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store.")) -> None:
+    """The store as a table: experiment, env, arch, seed, status, steps, last return, updated."""
+    from capcli.store.listing import print_runs
+
+    print_runs(store)
+
+
+# --- bench -------------------------------------------------------------------------------
+
+
+@bench_app.command("env")
+@user_errors
+def bench_env(
+    json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
+    seconds: float = typer.Option(1.0, help="Approximate time per measurement."),
+) -> None:
+    """Env steps per second with random actions, per env and batch size."""
+    from capcli.bench.env import run_env_bench
+
+    run_env_bench(json_lines=json_lines, seconds=seconds)
+
+
+@bench_app.command("train")
+@user_errors
+def bench_train(
+    json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
+    updates: int = typer.Option(3, help="PPO updates measured per architecture."),
+) -> None:
+    """Training throughput per env and architecture: end to end, rollout, update, compute bound."""
+    from capcli.bench.train import run_train_bench
+
+    run_train_bench(json_lines=json_lines, updates=updates)
+
+
+# --- evaluate / replay / store -----------------------------------------------------------
+
+
+@app.command()
+@user_errors
+def evaluate(
+    split: str = typer.Option(..., "--split", help="train, new-teams, new-robots or large-teams."),
+    store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
+    experiment: Optional[str] = typer.Option(None, "--experiment", help="Only this experiment."),
+    env: Optional[str] = typer.Option(None, "--env", help="Only this env (hsn, hmt)."),
+    arch: Optional[str] = typer.Option(None, "--arch", help="Only this architecture."),
+    sizes: Optional[str] = typer.Option(None, "--sizes", help="Team sizes, e.g. 3,4,5 (large-teams: 8,10,15)."),
+    teams: int = typer.Option(100, "--teams", min=1, help="Teams per size."),
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes per team."),
+    split_seed: int = typer.Option(2023, "--split-seed", help="Seed of the split's teams (same for every run)."),
+    stochastic: bool = typer.Option(False, "--stochastic", help="Sample actions instead of greedy."),
+    scene: str = typer.Option("first", "--scene", help="Foxglove scene for: first (episode of each team), all, none."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing episode files."),
+) -> None:
+    """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
+    from capcli.evaluate import EvalOptions, evaluate_store
+
+    options = EvalOptions(
+        split=split, store=store, experiment=experiment, env=env, arch=arch,
+        sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
+        stochastic=stochastic, scene=scene, force=force,
+    )
+    if evaluate_store(options) != 0:
+        raise typer.Exit(1)
+
+
+@app.command()
+@user_errors
+def replay(
+    run_dir: Path = typer.Argument(..., help="A run folder (STORE/<experiment>/<env>/<arch>/seed_<k>)."),
+    split: str = typer.Option(..., "--split", help="Which eval/<split>.mcap to read."),
+    episode: int = typer.Option(0, "--episode", help="Episode number in the file (0-based)."),
+    out: Path = typer.Option(..., "--out", help="Output image: .png (final frame + trails) or .gif (animation)."),
+) -> None:
+    """Draw one evaluation episode from its MCAP file."""
+    from capcli.replay import replay_episode
+
+    path = replay_episode(run_dir, split=split, episode=episode, out=out)
+    typer.echo(f"wrote {path}")
+
+
+@store_app.command("repair")
+@user_errors
+def store_repair(
+    file: Path = typer.Argument(..., help="A truncated .mcap episode file."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the salvaged file (default: FILE with .repaired.mcap)."),
+) -> None:
+    """Salvage the complete episodes of a truncated episode file into a new, valid file."""
+    from capcli.store.episodes import repair
+
+    report = repair(file, out)
+    typer.echo(report)
+
+
+# --- report ------------------------------------------------------------------------------
+
+
+@app.command()
+@user_errors
+def report(
+    store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
+    experiment: Optional[str] = typer.Option(None, "--experiment", help="Experiment to report (default: the only one, or 'default')."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default STORE/<experiment>/report)."),
+) -> None:
+    """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store."""
+    from capcli.report import build_report
+
+    out_dir = build_report(store=store, experiment=experiment, out=out)
+    typer.echo(f"report: {out_dir / 'REPORT.md'}")

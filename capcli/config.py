@@ -1,0 +1,82 @@
+"""Hydra composition of ``conf/`` against the typed schema in ``capcli.schema``.
+
+The schema is registered in Hydra's ConfigStore as ``capcli_schema`` (the first entry of
+``conf/config.yaml``'s defaults), so every composed config is type-checked and closed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+from capcli.errors import UserError
+from capcli.schema import TrainConfig
+
+SCHEMA_NAME = "capcli_schema"
+GROUPS = ("env", "arch", "algo", "experiment")
+
+
+def register_schema() -> None:
+    ConfigStore.instance().store(name=SCHEMA_NAME, node=TrainConfig)
+
+
+register_schema()
+
+
+def conf_dir() -> Path:
+    """The config tree: ``conf/`` beside the package (a source checkout or editable install)."""
+    path = Path(__file__).resolve().parent.parent / "conf"
+    if not (path / "config.yaml").is_file():
+        raise UserError(f"capcli's config tree was not found at {path}; install capcli from its source folder (pip install -e .)")
+    return path
+
+
+def group_options(group: str) -> list[str]:
+    return sorted(p.stem for p in (conf_dir() / group).glob("*.yaml"))
+
+
+def to_train_config(cfg: DictConfig | dict[str, Any]) -> TrainConfig:
+    """A composed (or loaded) config as the typed ``TrainConfig``; the ``hydra`` node is dropped."""
+    node = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
+    node = OmegaConf.masked_copy(node, [k for k in node.keys() if k != "hydra"])
+    merged = OmegaConf.merge(OmegaConf.structured(TrainConfig), node)
+    return OmegaConf.to_object(merged)  # type: ignore[return-value]
+
+
+def compose(overrides: Sequence[str] = ()) -> TrainConfig:
+    """Compose one config (no sweeps) — for Python use and tests; the CLI goes through Hydra's launchers."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            cfg = hydra_compose(config_name="config", overrides=list(overrides))
+    except (HydraException, OmegaConfBaseException) as err:
+        raise UserError(describe_config_error(err)) from None
+    return to_train_config(cfg)
+
+
+def describe_config_error(err: BaseException) -> str:
+    """One paragraph: Hydra's own message and its cause (they name the key), plus the valid options."""
+    parts: list[str] = []
+    seen: BaseException | None = err
+    while seen is not None:
+        for line in str(seen).splitlines():
+            line = line.strip()
+            if not line or "$VALUE" in line or line.startswith("invalid literal") or line.startswith(("full_key", "object_type", "reference_type", "Config search path", "provider=")):
+                continue
+            if line.startswith("To append to your config use"):
+                line = "there is no such key in capcli's schema."
+            if line not in parts:
+                parts.append(line)
+        seen = seen.__cause__ or seen.__context__
+    hints = "; ".join(f"{g}: {', '.join(group_options(g))}" for g in GROUPS)
+    return (
+        f"bad configuration: {' '.join(parts)}\n"
+        f"valid group options: {hints}. Keys and types: capcli/schema.py; show the composed config with `capcli train --cfg job`."
+    )

@@ -1,0 +1,90 @@
+"""Progress for people: a live bar on a terminal, plain periodic lines elsewhere (CI, pipes, Slurm)."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+LINE_EVERY_S = 10.0
+"""Seconds between plain progress lines when not on a terminal."""
+
+
+def stderr_console() -> Console:
+    return Console(file=sys.stderr)
+
+
+class TrainProgress:
+    """Shows one run's training progress; ``rich`` only applies when stderr is a terminal."""
+
+    def __init__(self, name: str, rich: bool = True) -> None:
+        self.name = name
+        self.console = stderr_console()
+        self.live = rich and self.console.is_terminal
+        self._progress: Progress | None = None
+        self._task: Any = None
+        self._last_line = 0.0
+
+    def __enter__(self) -> "TrainProgress":
+        if self.live:
+            self._progress = Progress(
+                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("{task.fields[sps]:>8} steps/s  return {task.fields[ret]}"), TimeElapsedColumn(),
+                console=self.console, transient=False,
+            )
+            self._progress.start()
+            self._task = self._progress.add_task(self.name, total=None, sps="-", ret="-")
+        else:
+            self.console.print(f"[train] {self.name}: started", highlight=False, markup=False)
+        return self
+
+    def update(self, stats: dict[str, Any]) -> None:
+        ret = stats.get("ep_return_mean", float("nan"))
+        ret_text = "-" if ret is None or (isinstance(ret, float) and math.isnan(ret)) else f"{ret:.3f}"
+        if self._progress is not None:
+            self._progress.update(self._task, completed=stats["steps"], total=stats["total_steps"],
+                                  sps=f"{stats.get('sps', 0):,.0f}", ret=ret_text)
+            return
+        now = time.monotonic()
+        if now - self._last_line >= LINE_EVERY_S or stats["steps"] >= stats["total_steps"]:
+            self._last_line = now
+            self.console.print(
+                f"[train] {self.name}: {stats['steps']:,}/{stats['total_steps']:,} steps, "
+                f"{stats.get('sps', 0):,.0f} steps/s, return {ret_text}", highlight=False, markup=False)
+
+    def finish(self, outcome: dict[str, Any]) -> dict[str, Any]:
+        if not self.live or outcome.get("status") != "done":
+            detail = f" ({outcome['error']})" if outcome.get("error") else ""
+            self.console.print(f"[train] {self.name}: {outcome.get('status')}{detail}", highlight=False, markup=False)
+        return outcome
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+
+def _fmt_return(value: Any) -> str:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return "-"
+    return "-" if math.isnan(value) else f"{value:.3f}"
+
+
+def print_sweep_table(outcomes: list[dict[str, Any]], missing: int = 0) -> None:
+    """The closing table of a sweep on stdout: one row per run."""
+    table = Table(title=f"capcli train: {len(outcomes)} run(s)")
+    for column in ("run", "status", "steps", "return", "wall s", "error"):
+        table.add_column(column, overflow="fold")
+    for o in sorted(outcomes, key=lambda o: o.get("run", "")):
+        table.add_row(str(o.get("run", "?")), str(o.get("status", "?")), f"{int(o.get('steps') or 0):,}",
+                      _fmt_return(o.get("return")), f"{float(o.get('wall_s') or 0):.1f}", str(o.get("error", ""))[:300])
+    console = Console(width=max(100, Console().width))
+    console.print(table)
+    if missing:
+        console.print(f"{missing} job(s) reported no result (crashed or killed before finishing); re-run the same command to resume them")

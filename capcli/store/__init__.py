@@ -1,0 +1,1 @@
+"""The result store: run folders (``runs.py``) and episode files (``episodes.py``)."""

@@ -1,0 +1,221 @@
+"""``capcli train``: Hydra composes and launches the jobs; each job trains one run into the store.
+
+Hydra owns composition, sweeps and launchers (basic, joblib, submitit); ``train_job`` is the
+task it runs once per combination. A job never raises: it records its outcome in run.json
+and in a small ``result.json`` in its Hydra job folder, which the CLI gathers into the sweep
+table. Hydra's folders live under ``STORE/.hydra/`` so they stay out of the user's way.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from capcli.config import compose, conf_dir, describe_config_error, to_train_config
+from capcli.errors import UserError
+from capcli.progress import TrainProgress
+from capcli.provenance import versions
+from capcli.schema import TrainConfig
+from capcli.store.atomic import atomic_write_json
+from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, run_path, write_config
+
+# Keys that may differ between two invocations of the same run without changing its result.
+_INCIDENTAL_KEYS = ("force", "store", "device", "torch_threads")
+
+
+def run_dir_for(cfg: TrainConfig) -> RunDir:
+    return RunDir(run_path(cfg.store.root, cfg.experiment.name, cfg.env.name, cfg.arch.name, cfg.seed))
+
+
+def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    diffs = []
+    for key in sorted(set(old) | set(new)):
+        if not prefix and key in _INCIDENTAL_KEYS:
+            continue
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            diffs += _config_diff(a, b, f"{prefix}{key}.")
+        elif a != b:
+            diffs.append(f"{prefix}{key}: {a!r} -> {b!r}")
+    return diffs
+
+
+def _clear_run(run: RunDir) -> None:
+    import shutil
+
+    for sub in (run.checkpoints_dir, run.train_dir, run.eval_dir):
+        shutil.rmtree(sub, ignore_errors=True)
+    for f in (run.run_json_path, run.config_path):
+        f.unlink(missing_ok=True)
+
+
+def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None) -> dict[str, Any]:
+    """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure."""
+    run = run_dir_for(cfg)
+    outcome: dict[str, Any] = {"run": run.name, "path": str(run.path), "status": "failed", "steps": 0,
+                               "return": float("nan"), "wall_s": 0.0, "error": ""}
+    started = time.time()
+    try:
+        with run.lock():
+            try:
+                record = run.read_run_json()
+            except CorruptRunError as err:
+                if not cfg.force:
+                    outcome["error"] = str(err)
+                    return outcome
+                record = {}
+            if cfg.force:
+                _clear_run(run)
+                record = {}
+            new_config = asdict(cfg)
+            if record and run.config_path.exists():
+                diffs = _config_diff(run.config(), new_config)
+                if diffs:
+                    outcome["error"] = (f"this run exists with a different config ({'; '.join(diffs[:4])}); "
+                                        "retrain it with --force or use another experiment name")
+                    return outcome
+            if record.get("status") == "done":
+                outcome.update(status="skipped", steps=record.get("steps", 0),
+                               error="already done", **{"return": record.get("return", float("nan"))})
+                return outcome
+            resumed = run.latest_checkpoint.exists()
+            write_config(run.path, cfg)
+            run.write_status("running", started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), pid=os.getpid(),
+                             resumed=resumed, error="", **versions())
+            try:
+                from capcli import ppo
+
+                result = ppo.train(cfg, run.path, on_progress=on_progress)
+            except Exception as err:  # the run's own failure: record it, let the sweep go on
+                tail = traceback.format_exc(limit=8)
+                message = f"{type(err).__name__}: {err}"
+                run.write_status("failed", error=message, traceback=tail, wall_s=time.time() - started)
+                outcome["error"] = message
+                return outcome
+            wall = time.time() - started
+            run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
+                             finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **{"return": result.ep_return_mean})
+            outcome.update(status="done", steps=result.steps, wall_s=wall, **{"return": result.ep_return_mean})
+            return outcome
+    except RunLockedError as err:
+        outcome.update(status="locked", error=str(err))
+        return outcome
+    except OSError as err:
+        outcome["error"] = f"cannot write the run folder {run.path}: {err.strerror or err}"
+        return outcome
+
+
+def _launcher_is_in_process() -> bool:
+    try:
+        return "BasicLauncher" in str(HydraConfig.get().launcher._target_)
+    except Exception:
+        return False
+
+
+@hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
+def train_job(cfg: DictConfig) -> dict[str, Any]:
+    """Hydra's task: one combination of the sweep."""
+    train_cfg = to_train_config(cfg)
+    if train_cfg.torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(train_cfg.torch_threads)
+    run = run_dir_for(train_cfg)
+    progress = TrainProgress(run.name, rich=_launcher_is_in_process())
+    with progress:
+        outcome = progress.finish(train_run(train_cfg, on_progress=progress.update))
+    atomic_write_json(Path(HydraConfig.get().runtime.output_dir) / "result.json", outcome)
+    return outcome
+
+
+def _is_sweep(overrides: Sequence[str]) -> bool:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    return any(o.is_sweep_override() for o in parsed)
+
+
+def _validate(overrides: Sequence[str]) -> list[TrainConfig]:
+    """Compose every job of the sweep before launching any, so a bad override fails at once."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        parsed = OverridesParser.create().parse_overrides([o for o in overrides if not o.startswith("hydra")])
+    except HydraException as err:
+        raise UserError(describe_config_error(err)) from None
+    grid: list[list[str]] = [[]]
+    for override in parsed:
+        key = override.get_key_element()
+        values = list(override.sweep_string_iterator()) if override.is_sweep_override() else [override.get_value_element_as_str()]
+        grid = [job + [f"{key}={v}"] for job in grid for v in values]
+    return [compose(job) for job in grid]
+
+
+def _check_store(root: str) -> None:
+    path = Path(root)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"store.root={root} is a file; point store.root at a folder (default: runs)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise UserError(f"store.root={root} is not writable ({err.strerror or err}); choose another with store.root=PATH") from None
+
+
+def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None) -> int:
+    """What ``capcli train`` does; returns the exit code."""
+    from capcli.progress import print_sweep_table
+
+    overrides = list(overrides)
+    if cfg_only:
+        argv = overrides + ["--cfg", cfg_only]
+        return _call_hydra(argv)
+    jobs = _validate(overrides)
+    multirun = multirun or _is_sweep(overrides)
+    _check_store(jobs[0].store.root)
+    stamp = time.strftime("%Y-%m-%d_%H-%M-%S") + f"_{os.getpid()}"
+    hydra_dir = Path(jobs[0].store.root) / ".hydra" / stamp
+    argv = overrides + [f"hydra.run.dir={hydra_dir}", f"hydra.sweep.dir={hydra_dir}"]
+    if force:
+        argv.append("force=true")
+    if multirun:
+        argv.insert(0, "--multirun")
+    code = _call_hydra(argv)
+    outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))]
+    missing = len(jobs) - len(outcomes)
+    print_sweep_table(outcomes, missing=missing)
+    failed = [o for o in outcomes if o.get("status") in ("failed", "locked")]
+    return 1 if failed or missing or code else 0
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {"run": str(path.parent), "status": "failed", "error": "unreadable result.json"}
+
+
+def _call_hydra(argv: list[str]) -> int:
+    saved = sys.argv
+    sys.argv = ["capcli train", *argv]
+    try:
+        train_job()
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    finally:
+        sys.argv = saved
+    return 0

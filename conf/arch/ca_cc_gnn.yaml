@@ -1,0 +1,3 @@
+# Capability in the encoder input, so it is communicated through the graph.
+name: ca_cc_gnn
+hidden: 64

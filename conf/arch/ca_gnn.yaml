@@ -1,0 +1,3 @@
+# Capability skips the graph and joins the head (aware, not communicated).
+name: ca_gnn
+hidden: 64

@@ -1,0 +1,3 @@
+# One-hot pool ID in the GNN encoder.
+name: id_gnn
+hidden: 64
