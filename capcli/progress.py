@@ -16,7 +16,7 @@ LINE_EVERY_S = 10.0
 
 
 def stderr_console() -> Console:
-    return Console(file=sys.stderr)
+    return Console(file=sys.stderr, soft_wrap=True)
 
 
 class TrainProgress:
@@ -31,21 +31,22 @@ class TrainProgress:
         self._last_line = 0.0
 
     def __enter__(self) -> "TrainProgress":
-        if self.live:
-            self._progress = Progress(
-                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                TextColumn("{task.fields[sps]:>8} steps/s  return {task.fields[ret]}"), TimeElapsedColumn(),
-                console=self.console, transient=False,
-            )
-            self._progress.start()
-            self._task = self._progress.add_task(self.name, total=None, sps="-", ret="-")
-        else:
-            self.console.print(f"[train] {self.name}: started", highlight=False, markup=False)
         return self
+
+    def _start_bar(self) -> None:
+        self._progress = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[sps]:>8} steps/s  return {task.fields[ret]}"), TimeElapsedColumn(),
+            console=self.console, transient=False,
+        )
+        self._progress.start()
+        self._task = self._progress.add_task(self.name, total=None, sps="-", ret="-")
 
     def update(self, stats: dict[str, Any]) -> None:
         ret = stats.get("ep_return_mean", float("nan"))
         ret_text = "-" if ret is None or (isinstance(ret, float) and math.isnan(ret)) else f"{ret:.3f}"
+        if self.live and self._progress is None:
+            self._start_bar()
         if self._progress is not None:
             self._progress.update(self._task, completed=stats["steps"], total=stats["total_steps"],
                                   sps=f"{stats.get('sps', 0):,.0f}", ret=ret_text)
@@ -58,7 +59,7 @@ class TrainProgress:
                 f"{stats.get('sps', 0):,.0f} steps/s, return {ret_text}", highlight=False, markup=False)
 
     def finish(self, outcome: dict[str, Any]) -> dict[str, Any]:
-        if not self.live or outcome.get("status") != "done":
+        if self._progress is None or outcome.get("status") != "done":
             detail = f" ({outcome['error']})" if outcome.get("error") else ""
             self.console.print(f"[train] {self.name}: {outcome.get('status')}{detail}", highlight=False, markup=False)
         return outcome

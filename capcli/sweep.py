@@ -88,6 +88,10 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                                error="already done", **{"return": record.get("return", float("nan"))})
                 return outcome
             resumed = run.latest_checkpoint.exists()
+            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint)):
+                run.write_status("failed", error=problem)
+                outcome["error"] = problem
+                return outcome
             write_config(run.path, cfg)
             run.write_status("running", started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), pid=os.getpid(),
                              resumed=resumed, error="", **versions())
@@ -112,6 +116,18 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
     except OSError as err:
         outcome["error"] = f"cannot write the run folder {run.path}: {err.strerror or err}"
         return outcome
+
+
+def _unreadable_checkpoint(path: Path) -> str:
+    """'' if ``path`` loads as a state dict, else why not (the run is failed, never silently retrained)."""
+    import torch
+
+    try:
+        torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:
+        return (f"checkpoint {path} cannot be read ({type(err).__name__}: {str(err)[:120]}); delete it to "
+                "restart the run from scratch, or retrain with --force")
+    return ""
 
 
 def _launcher_is_in_process() -> bool:

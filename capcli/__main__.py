@@ -1,0 +1,3 @@
+from capcli.cli import app
+
+app(prog_name="capcli")
