@@ -45,13 +45,15 @@ class AlgoConfig:
     name: str = "mappo"
     """Preset name, for the record."""
     total_steps: int = 2_000_000
-    """Training budget in env steps (one joint action of one team)."""
+    """Training budget in env steps (one joint action of one team); whole updates, so it may overshoot."""
     num_envs: int = 64
-    """Parallel envs per rollout."""
+    """Parallel envs per rollout (64 learned most per env step of 64/128/256 on HSN; 256 is ~1.3x faster)."""
     num_steps: int = 81
-    """Rollout length T per env before each update."""
+    """Rollout length T per env before each update (81 = one HSN episode)."""
     learning_rate: float = 5e-4
     """Adam learning rate (actor and critic)."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (CleanRL's PPO value; torch's default is 1e-8)."""
     anneal_lr: bool = False
     """Linearly anneal the learning rate to 0 over the budget."""
     gamma: float = 0.99
@@ -63,7 +65,7 @@ class AlgoConfig:
     nstep: int = 5
     """n for 'nstep' returns."""
     target_update_every: int = 200
-    """Updates between hard copies of the critic into the target critic ('nstep' only)."""
+    """PPO updates between hard copies of the critic into the target critic ('nstep' only)."""
     update_epochs: int = 4
     """Passes over each rollout."""
     num_minibatches: int = 4
@@ -77,15 +79,17 @@ class AlgoConfig:
     vf_coef: float = 0.5
     """Value loss coefficient."""
     max_grad_norm: float = 10.0
-    """Global gradient-norm clip."""
+    """Gradient-norm clip, applied to the actor and to the critic separately."""
     norm_adv: bool = True
     """Normalise advantages per minibatch."""
     resample_every: int = 10
     """Episodes between training-team resamples, per env."""
     checkpoint_every: int = 200_000
-    """Env steps between checkpoints (plus one at the end)."""
+    """Env steps between checkpoints of latest.pt (taken at the first update past each multiple, plus one at the end)."""
     log_every: int = 1
     """Updates between log lines."""
+    log_stdout: bool = False
+    """Also print SB3's log table to stdout (off: the CLI draws a progress bar)."""
 
 
 @dataclass
@@ -117,7 +121,8 @@ class TrainConfig:
     """Seed of every random stream of the run."""
     device: str = "cpu"
     """'cpu', 'cuda', 'cuda:1', or 'auto' (CUDA when present)."""
-    torch_threads: int = 0
-    """Torch intra-op threads for this run; 0 = torch's default."""
+    torch_threads: int = 1
+    """Torch intra-op threads for this run (0 = torch's default). 1 is fastest here: the batched
+    env and the small networks stall on intra-op parallelism; scale out with parallel jobs instead."""
     force: bool = False
     """Retrain from scratch even if the run is done (set by ``capcli train --force``)."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 import time
 import traceback
 from dataclasses import asdict
@@ -201,8 +202,9 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     jobs = _validate(overrides)
     multirun = multirun or _is_sweep(overrides)
     _check_store(jobs[0].store.root)
-    stamp = time.strftime("%Y-%m-%d_%H-%M-%S") + f"_{os.getpid()}"
-    hydra_dir = Path(jobs[0].store.root) / ".hydra" / stamp
+    hydra_root = Path(jobs[0].store.root) / ".hydra"
+    hydra_root.mkdir(parents=True, exist_ok=True)
+    hydra_dir = Path(tempfile.mkdtemp(prefix=time.strftime("%Y-%m-%d_%H-%M-%S_"), dir=hydra_root))
     argv = overrides + [f"hydra.run.dir={hydra_dir}", f"hydra.sweep.dir={hydra_dir}"]
     if force:
         argv.append("force=true")

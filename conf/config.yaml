@@ -12,7 +12,7 @@ defaults:
 
 seed: 0
 device: cpu
-torch_threads: 0
+torch_threads: 1
 store:
   root: runs
 

@@ -16,6 +16,14 @@ from typing import IO, Any, Iterator
 import torch
 
 
+def publish(tmp: str | Path, path: str | Path) -> None:
+    """Give a finished temporary file (mkstemp makes it 0600) the usual permissions and its final name."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary sibling of ``path``; on clean exit it replaces ``path``, on error it is removed."""
@@ -27,7 +35,7 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         try:
             os.unlink(tmp)

@@ -1,0 +1,88 @@
+"""``capcli bench env``: env steps per second with random actions, per env and batch size."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import torch
+
+from capcli.envs import ENV_NAMES, make_env
+from capcli.errors import UserError
+
+BATCH_SIZES = (1, 64, 1024, 8192)
+TEAM_SIZE = 4
+_ACTION_POOL = 32  # pre-drawn action tensors, cycled, so the RNG is not timed
+
+
+def measure(name: str, num_envs: int, seconds: float, team_size: int = TEAM_SIZE, windows: int = 5, **options) -> dict:
+    """Steps one batch for about ``seconds`` (after a warm-up), resetting finished envs by mask.
+
+    The time is split into ``windows``; the best window gives ``env_steps_per_s`` (the timeit
+    convention: other processes only ever slow a window down) and the median window
+    ``median_env_steps_per_s``.
+    """
+    env = make_env(name, num_envs, team_size, seed=0, **options)
+    g = torch.Generator().manual_seed(0)
+    actions = [torch.randint(0, 5, (num_envs, team_size), generator=g) for _ in range(_ACTION_POOL)]
+    for a in actions[:5]:
+        env.step(a)
+    steps, rates = 0, []
+    for _ in range(windows):
+        start = time.perf_counter()
+        deadline, done_steps = start + seconds / windows, steps
+        while True:
+            for _ in range(8):
+                result = env.step(actions[steps % _ACTION_POOL])
+                steps += 1
+                done = result.done
+                if bool(done.any()):
+                    env.reset(mask=done)
+            now = time.perf_counter()
+            if now >= deadline:
+                break
+        rates.append((steps - done_steps) / (now - start))
+    rates.sort()
+    best, median = rates[-1], rates[len(rates) // 2]
+    return {
+        "env": name,
+        "num_envs": num_envs,
+        "team_size": team_size,
+        "env_steps_per_s": round(best * num_envs, 1),
+        "robot_steps_per_s": round(best * num_envs * team_size, 1),
+        "us_per_step": round(1e6 / best, 2),
+        "median_env_steps_per_s": round(median * num_envs, 1),
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+def _thread_counts() -> tuple[int, ...]:
+    """1 thread and torch's default: on a loaded machine extra intra-op threads can cost 10x."""
+    default = torch.get_num_threads()
+    return (1,) if default == 1 else (1, default)
+
+
+def run_env_bench(json_lines: bool, seconds: float) -> None:
+    if seconds <= 0:
+        raise UserError(f"--seconds must be > 0, got {seconds}")
+    default = torch.get_num_threads()
+    rows = []
+    try:
+        for threads in _thread_counts():
+            torch.set_num_threads(threads)
+            for name in ENV_NAMES:
+                for b in BATCH_SIZES:
+                    row = measure(name, b, seconds)
+                    rows.append(row)
+                    if json_lines:
+                        print(json.dumps(row), flush=True)
+    finally:
+        torch.set_num_threads(default)
+    if json_lines:
+        return
+    print(f"team size {TEAM_SIZE}, random actions, HSN with safety on, {seconds:g} s per row; "
+          "best of 5 windows (median in the last column)")
+    print(f"{'env':<5}{'B':>6}{'threads':>9}{'env steps/s':>14}{'robot steps/s':>16}{'us/step':>11}{'median/s':>14}")
+    for r in rows:
+        print(f"{r['env']:<5}{r['num_envs']:>6}{r['torch_threads']:>9}{r['env_steps_per_s']:>14,.0f}"
+              f"{r['robot_steps_per_s']:>16,.0f}{r['us_per_step']:>11.1f}{r['median_env_steps_per_s']:>14,.0f}")

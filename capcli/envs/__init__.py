@@ -1,0 +1,54 @@
+"""Batched simulators: HSN (sensor network) and HMT (material transport).
+
+``make_env`` is the one entry point; ``api`` holds the contract (``Team``, ``StepResult``,
+``Env``), ``teams`` the paper's pools and the evaluation splits.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from capcli.envs._base import OPTIONS, VARIANTS, check_options
+from capcli.envs.api import NUM_ACTIONS, POOL_SIZE, Env, StepResult, Team
+from capcli.envs.hmt import HMTEnv
+from capcli.envs.hsn import HSNEnv
+from capcli.envs.teams import DEFAULT_SIZES, SPLITS, TeamResampler, pool, sample_split, training_teams
+
+ENV_NAMES = ("hsn", "hmt")
+_CLASSES = {"hsn": HSNEnv, "hmt": HMTEnv}
+CAP_DIMS = {name: cls.cap_dim for name, cls in _CLASSES.items()}
+OBS_DIMS = {name: cls.obs_dim for name, cls in _CLASSES.items()}
+MAX_STEPS = {name: cls.max_steps for name, cls in _CLASSES.items()}
+METRIC_NAMES = {name: cls.metric_names for name, cls in _CLASSES.items()}
+
+
+def make_env(
+    name: str,
+    num_envs: int,
+    team_size: int,
+    *,
+    variant: str = "paper",
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    **options,
+) -> Env:
+    """A batch of ``num_envs`` envs with teams of ``team_size`` robots.
+
+    Options (every env accepts all of them, so one config drives either env):
+    ``comm_radius: float | None = None`` (graph edges within this distance; None = all pairs),
+    ``safety: bool = True`` (HSN collision filter; no effect in HMT),
+    ``eval_penalty: bool = False`` (HSN ``reference``: -1 per violating step; no effect otherwise),
+    ``env_offset: int = 0`` (env b draws its random starts as env ``env_offset + b``: a B=1
+    env with ``env_offset=b`` replays env b of a bigger batch).
+    """
+    if name not in _CLASSES:
+        raise ValueError(f"unknown env {name!r}; expected one of {list(ENV_NAMES)}")
+    check_options(name, options)
+    return _CLASSES[name](num_envs, team_size, variant=variant, seed=seed, device=device, **options)
+
+
+__all__ = [
+    "CAP_DIMS", "DEFAULT_SIZES", "ENV_NAMES", "MAX_STEPS", "METRIC_NAMES", "NUM_ACTIONS", "OBS_DIMS", "OPTIONS",
+    "POOL_SIZE", "SPLITS", "VARIANTS", "Env", "HMTEnv", "HSNEnv", "StepResult", "Team", "TeamResampler",
+    "make_env", "pool", "sample_split", "training_teams",
+]

@@ -1,0 +1,285 @@
+"""``capcli evaluate --split S``: every finished run, zero-shot, on the split's teams -> ``eval/S.mcap``.
+
+The teams come from ``teams.sample_split(env, split, size, n_teams, split_seed)`` and the envs'
+start states and quotas from a seed derived from (split seed, split, size) alone, so every
+architecture and seed meets the same teams in the same starts. All teams x episodes of one
+team size run as one batch (B = teams x episodes), greedy unless ``stochastic``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from capcli.errors import UserError
+
+SCENES = ("first", "all", "none")
+
+
+@dataclass
+class EvalOptions:
+    """What ``capcli evaluate`` was asked (cli.py builds it from the command line)."""
+
+    split: str
+    store: Path = Path("runs")
+    experiment: str | None = None
+    env: str | None = None
+    arch: str | None = None
+    sizes: list[int] | None = None
+    """Team sizes; None = ``teams.DEFAULT_SIZES[split]``."""
+    teams: int = 100
+    """Teams per size."""
+    episodes: int = 10
+    """Episodes per team."""
+    split_seed: int = 2023
+    stochastic: bool = False
+    scene: str = "first"
+    """Foxglove ``/scene`` for the first episode of each team, all episodes, or none."""
+    force: bool = False
+    device: str = "cpu"
+    threads: int = 1
+    """Torch threads while evaluating: these small batched ops run fastest on one (see the note)."""
+
+
+@dataclass
+class Outcome:
+    """One row of the closing table."""
+
+    run: str
+    status: str  # written, kept, skipped, failed
+    episodes: int = 0
+    mean_return: float = math.nan
+    file: str = ""
+    note: str = ""
+    seconds: float = 0.0
+    sizes: list[int] = field(default_factory=list)
+
+
+def env_seed(split_seed: int, split: str, size: int) -> int:
+    """The eval envs' seed: a function of the split only, never of the run."""
+    from capcli.envs.teams import SPLITS
+
+    words = [split_seed & 0xFFFFFFFF, (split_seed >> 32) & 0xFFFFFFFF, SPLITS.index(split), size, 0xE7A1]
+    return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> 1)
+
+
+def world_geometry(env_name: str) -> dict[str, Any]:
+    """Arena, zones and seconds per decision step, from the env modules (drawn by Foxglove and replay)."""
+    if env_name == "hsn":
+        from capcli.envs import hsn
+
+        (x, y) = hsn.ARENA
+        return {"arena": [-x, x, -y, y], "zones": [], "step_seconds": hsn.SUBSTEPS * hsn.DT}
+    from capcli.envs import hmt
+
+    zones = [("lumber depot", hmt.LUMBER_DEPOT), ("concrete depot", hmt.CONCRETE_DEPOT), ("construction site", hmt.SITE)]
+    return {
+        "arena": [-1.0, 1.0, -1.0, 1.0],
+        "zones": [{"name": name, "center": list(centre), "radius": hmt.ZONE_RADIUS} for name, centre in zones],
+        "step_seconds": hmt.DT,
+    }
+
+
+def _check(options: EvalOptions) -> list[int] | None:
+    from capcli.envs import ENV_NAMES
+    from capcli.envs.teams import DEFAULT_SIZES, SPLITS
+    from capcli.policies import ARCHS
+
+    if options.split not in SPLITS:
+        raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(SPLITS)}")
+    if options.env is not None and options.env not in ENV_NAMES:
+        raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(ENV_NAMES)}")
+    if options.arch is not None and options.arch not in ARCHS:
+        raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(ARCHS)}")
+    if options.scene not in SCENES:
+        raise UserError(f"unknown --scene {options.scene!r}; expected one of {', '.join(SCENES)}")
+    if options.teams < 1 or options.episodes < 1:
+        raise UserError(f"--teams and --episodes must be >= 1, got {options.teams} and {options.episodes}")
+    sizes = list(options.sizes) if options.sizes else list(DEFAULT_SIZES[options.split])
+    if options.split == "train" and sizes != [4]:
+        raise UserError(f"split 'train' holds the paper's 5 training teams of 4 robots; drop --sizes (got {sizes})")
+    return sizes
+
+
+def sample_teams(env_name: str, split: str, sizes: list[int], n_teams: int, split_seed: int) -> dict[int, Any]:
+    from capcli.envs.teams import sample_split
+
+    try:
+        return {size: sample_split(env_name, split, size, n_teams, split_seed) for size in sizes}
+    except ValueError as err:
+        raise UserError(f"cannot sample split {split!r}: {err}") from None
+
+
+def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[int, Any],
+                 on_size: Callable[[int, float], None] = lambda size, ret: None) -> Outcome:
+    """Evaluate one finished run on every size of the split and write its episode file."""
+    from capcli.envs import make_env
+    from capcli.envs.teams import NEW_ROBOT_RANGES
+    from capcli.evaluate_rollout import rollout, summarise
+    from capcli.ppo import load_actor
+    from capcli.store.episodes import EpisodeWriter
+
+    start = time.perf_counter()
+    device = torch.device(options.device)
+    cfg = run.config()
+    env_cfg = cfg["env"]
+    actor, _ = load_actor(run.final_checkpoint, device)
+    world = world_geometry(run.env)
+    n_episodes = len(sizes) * options.teams * options.episodes
+    metadata = {
+        "experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": str(run.seed),
+        "split": options.split, "split_seed": str(options.split_seed), "sizes": sizes,
+        "episodes_per_team": str(options.episodes), "num_episodes": str(n_episodes),
+        "stochastic": options.stochastic, "config": cfg, "world": world,
+        "env_seeds": {str(s): env_seed(options.split_seed, options.split, s) for s in sizes},
+        "teams": {str(s): {"capabilities": t.capabilities.tolist(), "ids": t.ids.tolist()} for s, t in teams.items()},
+        "new_robots": NEW_ROBOT_RANGES.get(run.env, ""),
+    }
+    path = run.eval_path(options.split)
+    returns: list[float] = []
+    with EpisodeWriter(path, metadata, step_seconds=world["step_seconds"]) as writer:
+        for size in sizes:
+            team = teams[size].repeat_interleave(options.episodes).to(device)
+            seed = env_seed(options.split_seed, options.split, size)
+            env = make_env(run.env, team.num_envs, size, variant=env_cfg.get("variant", "paper"), seed=seed,
+                           device=device, comm_radius=env_cfg.get("comm_radius"), safety=env_cfg.get("safety", True),
+                           eval_penalty=True)
+            generator = None
+            if options.stochastic:
+                generator = torch.Generator(device=device).manual_seed(seed ^ (run.seed * 0x9E3779B1))
+            result = rollout(env, actor, team, greedy=not options.stochastic, generator=generator)
+            summaries = summarise(run.env, result, team.to("cpu"), env.max_steps, options.split, options.episodes)
+            index = torch.arange(team.num_envs) % options.episodes
+            scenes = {"first": index == 0, "all": index >= 0, "none": index < 0}[options.scene].tolist()
+            writer.write_batch(summaries, result.episode_steps(), scenes)
+            size_returns = [s["return"] for s in summaries]
+            returns += size_returns
+            on_size(size, float(np.mean(size_returns)))
+    return Outcome(run.name, "written", len(returns), float(np.mean(returns)), str(path),
+                   seconds=time.perf_counter() - start, sizes=sizes)
+
+
+def _skip_reason(run: Any, options: EvalOptions) -> str | None:
+    from capcli.policies import ARCHS
+
+    status = run.status
+    if status != "done":
+        return f"not finished (status {status}); finish it with `capcli train` first"
+    if not run.final_checkpoint.is_file():
+        return f"status done but no final checkpoint at {run.final_checkpoint}; retrain it with --force"
+    spec = ARCHS.get(run.arch)
+    if spec is None:
+        return f"unknown architecture {run.arch!r} in the store layout"
+    if options.split == "new-robots" and spec.uses_ids:
+        return f"{run.arch} is an ID architecture and cannot act for robots outside the training pool"
+    return None
+
+
+def _kept(name: str, path: Path, say: Callable[[str], None]) -> Outcome:
+    from capcli.store.episodes import EpisodeFileError, count_episodes
+
+    try:
+        count, note = count_episodes(path), ""
+    except EpisodeFileError:
+        count, note = 0, "truncated or corrupt: `capcli store repair` it or re-evaluate with --force"
+    say(f"keep {path} ({note or f'{count} episodes already there'}; --force re-evaluates)")
+    return Outcome(name, "kept", episodes=count, file=str(path), note=note)
+
+
+def evaluate_store(options: EvalOptions) -> int:
+    """Evaluate every finished run that matches; 0, or 1 if some run failed to evaluate."""
+    from capcli.progress import stderr_console
+    from capcli.store.runs import find_runs
+
+    sizes = _check(options)
+    console = stderr_console()
+    say = lambda text: console.print(f"[evaluate] {text}", highlight=False, markup=False)  # noqa: E731
+    runs = find_runs(options.store, options.experiment, options.env, options.arch)
+    filters = " ".join(f"--{k} {v}" for k, v in (("experiment", options.experiment), ("env", options.env), ("arch", options.arch)) if v)
+    if not runs:
+        raise UserError(f"no runs in {options.store} {filters}".rstrip() + "; train some first with `capcli train`")
+
+    outcomes: list[Outcome] = []
+    todo = []
+    for run in runs:
+        reason = _skip_reason(run, options)
+        if reason is not None:
+            say(f"skip {run.name}: {reason}")
+            outcomes.append(Outcome(run.name, "skipped", note=reason))
+        elif run.eval_path(options.split).exists() and not options.force:
+            outcomes.append(_kept(run.name, run.eval_path(options.split), say))
+        else:
+            todo.append(run)
+    if all(o.status == "skipped" for o in outcomes) and not todo and not any("ID architecture" in o.note for o in outcomes):
+        raise UserError(f"no finished runs in {options.store} {filters}".rstrip() + "; finish them with `capcli train`")
+
+    teams_by_env: dict[str, dict[int, Any]] = {}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(options.threads if options.threads > 0 else threads)
+    try:
+        with _Bar(console, total=len(todo) * len(sizes)) as bar:
+            for run in todo:
+                if run.env not in teams_by_env:
+                    teams_by_env[run.env] = sample_teams(run.env, options.split, sizes, options.teams, options.split_seed)
+
+                def on_size(size: int, mean_return: float, run: Any = run) -> None:
+                    bar.advance(f"{run.name} size {size}: mean return {mean_return:.3f}")
+
+                try:
+                    outcome = evaluate_run(run, options, sizes, teams_by_env[run.env], on_size)
+                except Exception as err:  # one broken run must not stop the others
+                    say(f"FAILED {run.name}: {type(err).__name__}: {err}")
+                    outcome = Outcome(run.name, "failed", note=f"{type(err).__name__}: {err}")
+                outcomes.append(outcome)
+    finally:
+        torch.set_num_threads(threads)
+    _print_table(options.split, outcomes)
+    return 1 if any(o.status == "failed" for o in outcomes) else 0
+
+
+class _Bar:
+    """rich progress over runs x sizes on a terminal; one plain line per step elsewhere."""
+
+    def __init__(self, console: Any, total: int) -> None:
+        self.console, self.total, self.done = console, total, 0
+        self.progress: Any = None
+
+    def __enter__(self) -> "_Bar":
+        if self.console.is_terminal and self.total:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.progress = Progress(TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(),
+                                     TextColumn("{task.description}"), TimeElapsedColumn(), console=self.console)
+            self.progress.start()
+            self.task = self.progress.add_task("", total=self.total)
+        return self
+
+    def advance(self, text: str) -> None:
+        self.done += 1
+        if self.progress is not None:
+            self.progress.update(self.task, advance=1, description=text)
+        else:
+            self.console.print(f"[evaluate] {self.done}/{self.total} {text}", highlight=False, markup=False)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+def _print_table(split: str, outcomes: list[Outcome]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"capcli evaluate --split {split}: {len(outcomes)} run(s)")
+    for column in ("run", "split", "status", "episodes", "mean return", "file"):
+        table.add_column(column, overflow="fold")
+    for o in sorted(outcomes, key=lambda o: o.run):
+        ret = "-" if math.isnan(o.mean_return) else f"{o.mean_return:.3f}"
+        table.add_row(o.run, split, o.status if not o.note else f"{o.status}: {o.note}", str(o.episodes or "-"), ret, o.file)
+    Console(width=max(120, Console().width)).print(table)

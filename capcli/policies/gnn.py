@@ -1,0 +1,41 @@
+"""GNN actor: encoder, one graph convolution over the env's adjacency, head (DESIGN.md §4).
+
+    e_i = ReLU(W_enc x_i)
+    h_i = ReLU(sum_{j in N(i) and i} phi(e_j))      phi = Linear-ReLU-Linear
+    logits_i = head(concat(e_i, h_i[, c_i]))        head = Linear-ReLU-Linear
+
+The sum over neighbours is one batched matmul with (adjacency + I), so the actor works for
+any team size and is permutation equivariant. ``extra_in_encoder`` decides whether the id or
+capability is communicated (enters the encoder, CA+CC and ID) or only reaches the head (CA).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from capcli.envs.api import NUM_ACTIONS, Team
+from capcli.policies.features import Extra, extra_dim, extra_features
+from capcli.policies.mlp import layer
+
+
+class GNNActor(nn.Module):
+    def __init__(self, obs_dim: int, cap_dim: int, extra: Extra, extra_in_encoder: bool, hidden: int = 64):
+        super().__init__()
+        self.extra, self.cap_dim, self.extra_in_encoder = extra, cap_dim, extra_in_encoder
+        e_dim = extra_dim(extra, cap_dim)
+        self.encoder = nn.Sequential(layer(obs_dim + (e_dim if extra_in_encoder else 0), hidden), nn.ReLU())
+        self.phi = nn.Sequential(layer(hidden, hidden), nn.ReLU(), layer(hidden, hidden))
+        head_in = 2 * hidden + (0 if extra_in_encoder else e_dim)
+        self.head = nn.Sequential(layer(head_in, hidden), nn.ReLU(), layer(hidden, NUM_ACTIONS, std=0.01))
+
+    def forward(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor) -> torch.Tensor:
+        """``obs`` (B, N, obs_dim), ``adjacency`` (B, N, N) bool without self loops -> logits (B, N, 5)."""
+        extra = extra_features(self.extra, team, self.cap_dim).to(obs.dtype)
+        enc_in = torch.cat([obs, extra], dim=-1) if self.extra_in_encoder else obs
+        e = self.encoder(enc_in)
+        messages = self.phi(e)
+        # Self term added explicitly: the env's adjacency has no self loops.
+        h = torch.relu(torch.bmm(adjacency.to(messages.dtype), messages) + messages)
+        head_in = [e, h] if self.extra_in_encoder else [e, h, extra]
+        return self.head(torch.cat(head_in, dim=-1))

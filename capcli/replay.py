@@ -1,0 +1,155 @@
+"""``capcli replay``: draw one evaluation episode from its MCAP file alone (matplotlib).
+
+``.png``: arena, zones, each robot's trail and final position (HSN: with its sensing disc;
+HMT: coloured by what it carries). ``.gif``: the same, animated step by step.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capcli.errors import UserError
+
+FORMATS = (".png", ".gif")
+FPS = 8
+DPI = {".png": 110, ".gif": 72}
+
+
+def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
+    from capcli.store.episodes import iter_steps, publish, read_metadata, read_summaries
+
+    run_dir, out = Path(run_dir), Path(out)
+    if out.suffix.lower() not in FORMATS:
+        raise UserError(f"--out must end in .png (final frame and trails) or .gif (animation), got {out.name!r}")
+    path = run_dir / "eval" / f"{split}.mcap"
+    if not path.is_file():
+        held = sorted(p.stem for p in (run_dir / "eval").glob("*.mcap")) if (run_dir / "eval").is_dir() else []
+        hint = f"this run has: {', '.join(held)}" if held else f"run `capcli evaluate --split {split}` first"
+        raise UserError(f"{path} does not exist; {hint}")
+    meta = read_metadata(path)
+    summary = next((s for s in read_summaries(path) if s["episode_index"] == episode), None)
+    if summary is None:
+        raise UserError(f"{path}: no episode {episode} (episodes are numbered 0..{int(meta.get('num_episodes', 1)) - 1})")
+    steps = list(iter_steps(path, episode))
+    if len(steps) != summary["steps"] + 1:
+        raise UserError(f"{path}: episode {episode} has no per-step record (written without /state)")
+    frames = Frames(
+        positions=np.stack([s["positions"] for s in steps]),
+        loads=np.stack([s["loads"] for s in steps]),
+        capabilities=np.asarray(summary["capabilities"], dtype=np.float64),
+    )
+    title = _title(meta, summary, run_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=out.suffix, dir=out.parent)
+    os.close(fd)
+    try:
+        draw(meta.get("env", "hsn"), meta.get("world"), frames, title, Path(tmp), animate=out.suffix.lower() == ".gif")
+        publish(Path(tmp), out)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return out
+
+
+class Frames:
+    """An episode's positions ``(T+1, N, 2)``, loads ``(T+1, N, K)`` and capabilities ``(N, C)``."""
+
+    def __init__(self, positions: np.ndarray, loads: np.ndarray, capabilities: np.ndarray) -> None:
+        self.positions, self.loads, self.capabilities = positions, loads, capabilities
+
+    @property
+    def num_steps(self) -> int:
+        return self.positions.shape[0] - 1
+
+
+def _title(meta: dict[str, Any], summary: dict[str, Any], run_dir: Path) -> str:
+    who = f"{meta.get('env', '?')} / {meta.get('arch', '?')} / seed {meta.get('seed', '?')}"
+    head = f"{who} - {summary.get('split', meta.get('split'))} episode {summary['episode_index']}"
+    facts = [f"team {summary['team_index']} of {summary['team_size']} robots", f"return {summary['return']:.2f}",
+             f"{summary['steps']} steps"]
+    if "connected_final" in summary:
+        facts += [f"overlap {summary['overlap']:.3f}", "connected" if summary["connected_final"] else "not connected"]
+    if "quota_met" in summary:
+        facts.append(f"quota {summary.get('quota_lumber')} L / {summary.get('quota_concrete')} C "
+                     + ("met" if summary["quota_met"] else "not met"))
+    return head + "\n" + ", ".join(facts)
+
+
+def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out: Path, animate: bool) -> None:
+    """Render to ``out``: the last frame with full trails, or (``animate``) every frame as a GIF."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle, Rectangle
+
+    from capcli.store.episodes_scene import ZONE_COLOURS, robot_colour, world_for
+
+    world = world_for(env, world)
+    x0, x1, y0, y1 = world["arena"]
+    n = frames.positions.shape[1]
+    fig = Figure(figsize=(7.5, 7.5 * (y1 - y0 + 0.5) / (x1 - x0 + 0.3)), dpi=DPI[".gif" if animate else ".png"])
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.set_xlim(x0 - 0.15, x1 + 0.15)
+    ax.set_ylim(y0 - 0.15, y1 + 0.15)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, ec="0.2"))
+    for zone in world["zones"]:
+        colour = ZONE_COLOURS.get(zone["name"], (0.5, 0.5, 0.5))
+        ax.add_patch(Circle(zone["center"], zone["radius"], color=colour, alpha=0.3, lw=0))
+        ax.annotate(zone["name"], zone["center"], ha="center", va="center", fontsize=8, color="0.15")
+    palette = [f"C{i % 10}" for i in range(n)]
+    trails = [ax.plot([], [], "-", color=palette[i], lw=1.2, alpha=0.8)[0] for i in range(n)]
+    starts = ax.scatter(frames.positions[0, :, 0], frames.positions[0, :, 1], s=18, marker="x", c=palette, zorder=3)
+    starts.set_label("start")
+    discs = []
+    if env == "hsn":
+        for i in range(n):
+            disc = Circle((0, 0), float(frames.capabilities[i, 0]), color=palette[i], alpha=0.15, lw=1)
+            ax.add_patch(disc)
+            discs.append(disc)
+    robots = ax.scatter(np.zeros(n), np.zeros(n), s=140, edgecolors=palette, linewidths=2, zorder=4)
+    labels = [ax.annotate(_robot_label(env, i, frames.capabilities[i]), (0, 0), xytext=(6, 6),
+                          textcoords="offset points", fontsize=7) for i in range(n)]
+    step_text = ax.text(x0, y0 - 0.12, "", fontsize=8)
+
+    def show(t: int) -> list[Any]:
+        xy = frames.positions[t]
+        for i in range(n):
+            trails[i].set_data(frames.positions[: t + 1, i, 0], frames.positions[: t + 1, i, 1])
+            labels[i].xy = tuple(xy[i])
+        for disc, centre in zip(discs, xy):
+            disc.center = tuple(centre)
+        robots.set_offsets(xy)
+        robots.set_facecolors([_fill(env, palette[i], load, robot_colour) for i, load in enumerate(frames.loads[t])])
+        step_text.set_text(f"step {t}/{frames.num_steps}" + (_load_key() if env == "hmt" else ""))
+        return [*trails, *discs, robots, *labels, step_text]
+
+    if animate:
+        animation = FuncAnimation(fig, show, frames=range(frames.num_steps + 1), blit=False)
+        animation.save(str(out), writer=PillowWriter(fps=FPS))
+    else:
+        show(frames.num_steps)
+        fig.savefig(out, format="png", bbox_inches="tight")
+
+
+def _robot_label(env: str, i: int, capability: np.ndarray) -> str:
+    if env == "hmt":
+        return f"{i} (L {capability[0]:.2f}, C {capability[1]:.2f})"
+    return f"{i} (r {capability[0]:.2f})"
+
+
+def _fill(env: str, own: str, load: np.ndarray, robot_colour: Any) -> Any:
+    """HSN robots in their own colour; HMT robots filled with what they carry (white: nothing)."""
+    if env != "hmt":
+        return own
+    return robot_colour(env, load) if load.size and load.max() > 0 else "white"
+
+
+def _load_key() -> str:
+    return "   robot fill: brown = lumber, grey = concrete, white = empty"

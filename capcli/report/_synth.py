@@ -1,0 +1,172 @@
+"""Synthetic episode data with known effects, for tests and the report benchmark.
+
+``python -m capcli.report._synth STORE [--teams 100 --episodes 10 --seeds 3]`` writes a full
+sweep's episode files (2 envs x 5 archs x seeds x 4 splits) plus training curves, so
+``capcli report --store STORE`` can be timed without training anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from capcli.report.spec import ARCH_ORDER, applies
+
+HSN_STEPS = 81
+HMT_STEPS = 100
+SIZES = {"train": (4,), "new-teams": (3, 4, 5), "new-robots": (3, 4, 5), "large-teams": (8, 10, 15)}
+
+# Mean return and steps (HMT) per env x split x arch, shaped so that every claim C1..C7 holds.
+PAPER_LIKE: dict[str, dict[str, dict[str, dict[str, float]]]] = {
+    "hmt": {
+        "train": {a: {"return": 3.0, "steps": s} for a, s in
+                  zip(ARCH_ORDER, (45.0, 45.0, 40.0, 40.0, 41.0))},
+        "new-teams": {a: {"return": r, "steps": s} for a, r, s in
+                      zip(ARCH_ORDER, (1.5, 1.6, 2.8, 2.5, 2.4), (70.0, 68.0, 40.0, 50.0, 55.0))},
+        "new-robots": {a: {"return": r, "steps": s} for a, r, s in
+                       zip(ARCH_ORDER, (1.0, 1.0, 2.6, 2.5, 2.0), (80.0, 80.0, 45.0, 48.0, 60.0))},
+        "large-teams": {a: {"return": r, "steps": s} for a, r, s in
+                        zip(ARCH_ORDER, (1.0, 1.2, 3.0, 2.8, 2.5), (60.0, 58.0, 30.0, 33.0, 36.0))},
+    },
+    "hsn": {
+        "train": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-5.0, -4.9, -8.0, -5.0, -4.9))},
+        "new-teams": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-9.0, -9.5, -7.0, -6.0, -5.0))},
+        "new-robots": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-9.0, -9.0, -8.0, -6.0, -5.0))},
+        "large-teams": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-30.0, -31.0, -25.0, -22.0, -20.0))},
+    },
+}
+
+
+def paper_like() -> dict:
+    return copy.deepcopy(PAPER_LIKE)
+
+
+def synth_episodes(
+    env: str, arch: str, seed: int, split: str, means: dict | None = None, teams: int = 5,
+    episodes: int = 2, sizes: tuple[int, ...] | None = None, seed_sd: float = 0.02,
+    episode_sd: float = 0.3, experiment: str = "default",
+) -> pd.DataFrame:
+    """One run's episodes of one split as the rows ``read_episodes`` returns (metrics known).
+
+    Each seed's metric is its target mean plus a seed offset ~ N(0, seed_sd * |mean|); the
+    episode noise is symmetric around that, so seed means sit near target + offset.
+    """
+    means = (means or PAPER_LIKE)[env][split][arch]
+    sizes = sizes or SIZES[split]
+    rng = np.random.default_rng([seed, ARCH_ORDER.index(arch) if arch in ARCH_ORDER else 9, len(split), len(env)])
+    n = teams * episodes
+    frames = []
+    for size in sizes:
+        team_index = np.repeat(np.arange(teams), episodes)
+        offset = rng.normal(0.0, seed_sd, 2)
+        ret = means["return"] * (1 + np.sign(means["return"]) * offset[0]) + rng.normal(0, episode_sd, n)
+        row = {
+            "split": split, "team_index": team_index, "team_size": size,
+            "episode": np.tile(np.arange(episodes), teams), "episode_index": np.arange(n),
+            "capabilities": [[0.5] * size] * n, "ids": [list(range(size))] * n, "return": ret,
+        }
+        if env == "hmt":
+            steps = np.clip(np.round(means["steps"] * (1 + offset[1]) + rng.normal(0, 5.0, n)), 5, HMT_STEPS)
+            met = steps < HMT_STEPS
+            t = np.arange(HMT_STEPS)[None, :]
+            frac_left = np.clip(1 - (t + 1) / steps[:, None], 0, 1)  # linear delivery until done
+            row.update(
+                steps=steps.astype(int), steps_to_quota=steps.astype(int), quota_met=met,
+                surplus=np.abs(rng.normal(0, 0.2, n)), quota_lumber=np.full(n, 4), quota_concrete=np.full(n, 3),
+                quota_met_by_step=list((t + 1 >= steps[:, None]) & met[:, None]),
+                lumber_remaining_by_step=list(frac_left), concrete_remaining_by_step=list(frac_left * 0.9),
+            )
+        else:
+            connect_at = rng.integers(5, 120, n)  # beyond 80: never connected
+            t = np.arange(HSN_STEPS)[None, :]
+            by_step = t >= connect_at[:, None]
+            coll = rng.poisson(0.2, n)
+            bound = rng.poisson(0.1, n)
+            row.update(
+                steps=np.full(n, HSN_STEPS), overlap=np.abs(rng.normal(0.2, 0.05, n)),
+                connected_final=by_step[:, -1], connected_frac=by_step.mean(axis=1),
+                violations=coll + bound, collisions=coll, boundary_violations=bound,
+                connected_by_step=list(by_step),
+            )
+        frames.append(pd.DataFrame(row))
+    df = pd.concat(frames, ignore_index=True)
+    df.insert(0, "experiment", experiment)
+    df.insert(1, "env", env)
+    df.insert(2, "arch", arch)
+    df.insert(3, "seed", seed)
+    return df
+
+
+def synth_frame(seeds: int = 3, means: dict | None = None, envs=("hmt", "hsn"), archs=ARCH_ORDER,
+                splits=tuple(SIZES), **kwargs) -> pd.DataFrame:
+    """All runs' episodes in one frame (ID archs skip new-robots, as evaluate does)."""
+    parts = [
+        synth_episodes(env, arch, seed, split, means=means, **kwargs)
+        for env in envs for arch in archs for seed in range(seeds) for split in splits
+        if applies(env, split, arch)
+    ]
+    return pd.concat(parts, ignore_index=True)
+
+
+def write_progress(path: Path, env: str, arch: str, seed: int, updates: int = 50) -> None:
+    """An SB3-style progress.csv whose return rises towards the arch's training-team mean."""
+    target = PAPER_LIKE[env]["train"].get(arch, {"return": 0.0})["return"]
+    rng = np.random.default_rng([seed, len(arch)])
+    steps = np.linspace(0, 2_000_000, updates).astype(int) + 4096
+    start = target - 3 * abs(target) - 1
+    curve = target + (start - target) * np.exp(-steps / 4e5) + rng.normal(0, 0.05 * abs(target) + 0.01, updates)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame({"time/total_timesteps": steps, "rollout/ep_return_mean": curve, "train/loss": 0.0}).to_csv(path, index=False)
+
+
+def write_store(root: Path, seeds: int = 3, teams: int = 100, episodes: int = 10, means: dict | None = None,
+                experiment: str = "default", envs=("hmt", "hsn"), archs=ARCH_ORDER, splits=tuple(SIZES)) -> list[Path]:
+    """A synthetic result store: eval/<split>.mcap per run and split, train/progress.csv per run."""
+    from capcli.store.episodes import write_episode_file
+    from capcli.store.runs import run_path
+
+    written = []
+    for env in envs:
+        for arch in archs:
+            for seed in range(seeds):
+                run = run_path(root, experiment, env, arch, seed)
+                write_progress(run / "train" / "progress.csv", env, arch, seed)
+                for split in splits:
+                    if not applies(env, split, arch):
+                        continue
+                    df = synth_episodes(env, arch, seed, split, means=means, teams=teams, episodes=episodes,
+                                        experiment=experiment)
+                    metadata = {"experiment": experiment, "env": env, "arch": arch, "seed": seed, "split": split}
+                    rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
+                    path = run / "eval" / f"{split}.mcap"
+                    write_episode_file(path, metadata, _plain(rows))
+                    written.append(path)
+    return written
+
+
+def _plain(rows: list[dict]) -> list[dict]:
+    """numpy scalars/arrays -> Python values (JSON-encodable summaries)."""
+    out = []
+    for row in rows:
+        out.append({k: (v.tolist() if isinstance(v, np.ndarray) else v.item() if isinstance(v, np.generic) else v)
+                    for k, v in row.items()})
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("store", type=Path)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--teams", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=10)
+    args = parser.parse_args()
+    paths = write_store(args.store, seeds=args.seeds, teams=args.teams, episodes=args.episodes)
+    print(f"wrote {len(paths)} episode files under {args.store}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,256 @@
+"""Figures in the paper's layout, one colour per architecture everywhere (matplotlib, Agg).
+
+- training_curves.png: team return vs env steps, mean and 95% CI over seeds per arch.
+- train_teams.png: the paper's Fig. 2 (training teams: HMT return, steps; HSN return, overlap).
+- <env>_<split>_boxes.png: box plots per arch, rows = metrics, columns = team sizes. Boxes pool
+  every episode of every seed (as the paper's); the white dot is the mean; no fliers drawn.
+- <env>_<split>_by_step.png: HMT % quota met / % lumber and concrete remaining by step; HSN %
+  fully connected by step. Per-seed means first; line = mean over seeds, band = 95% CI.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from capcli.report.spec import (  # noqa: E402
+    BOX_METRICS, BY_STEP, ENV_TITLE, METRIC_BY_COLUMN, SPLIT_TITLE, SPLITS, arch_colour, arch_label, arch_sort_key,
+)
+from capcli.report.stats import BAND_RESAMPLES, StepCurve, mean_ci_rows, series_matrix, step_curves  # noqa: E402
+from capcli.store.atomic import atomic_write_bytes  # noqa: E402
+
+DPI = 100
+PANEL = (3.7, 2.8)  # inches per panel
+GRID_POINTS = 100
+
+
+@dataclass(frozen=True)
+class Figure:
+    path: Path
+    title: str
+    caption: str
+
+
+def _archs(values) -> list[str]:
+    if isinstance(values, pd.Series):
+        values = values.unique()
+    return sorted(set(values), key=arch_sort_key)
+
+
+MARGIN = dict(left=0.95, right=0.2, bottom=0.55, top=0.95)  # inches; top holds title + legend
+
+
+def _grid(rows: int, cols: int, hspace: float = 0.45):
+    """A fixed-margin grid (tight_layout costs more than drawing the figure, on every figure)."""
+    # At least ~7.5 in wide, so that the legend of five archs fits above a single column.
+    width = max(PANEL[0] * cols, 6.3) + MARGIN["left"] + MARGIN["right"]
+    height = PANEL[1] * rows + MARGIN["bottom"] + MARGIN["top"]
+    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
+    fig.subplots_adjust(left=MARGIN["left"] / width, right=1 - MARGIN["right"] / width,
+                        bottom=MARGIN["bottom"] / height, top=1 - MARGIN["top"] / height,
+                        wspace=0.4, hspace=hspace)
+    return fig, axes
+
+
+def _finish(fig, archs: list[str], path: Path, title: str) -> None:
+    handles = [Patch(facecolor=arch_colour(a), edgecolor="black", label=arch_label(a)) for a in archs]
+    height = fig.get_figheight()
+    fig.suptitle(title, fontsize=12, y=1 - 0.12 / height, va="top")
+    fig.legend(handles=handles, loc="upper center", ncol=len(handles), frameon=False,
+               bbox_to_anchor=(0.5, 1 - 0.4 / height), fontsize=9)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _box_panel(ax, frame: pd.DataFrame, metric: str, archs: list[str]) -> None:
+    spec = METRIC_BY_COLUMN[metric]
+    values = pd.to_numeric(frame[metric], errors="coerce").astype(float) * spec.scale
+    data, present = [], []
+    for arch in archs:
+        v = values[frame["arch"] == arch].dropna().to_numpy()
+        if len(v):
+            data.append(v)
+            present.append(arch)
+    if not data:
+        ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+        ax.set_xticks([])
+        return
+    box = ax.boxplot(data, patch_artist=True, showfliers=False, showmeans=True, widths=0.6,
+                     meanprops=dict(marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4),
+                     medianprops=dict(color="black"))
+    for patch, arch in zip(box["boxes"], present):
+        patch.set_facecolor(arch_colour(arch))
+    ax.set_xticks(range(1, len(present) + 1), [arch_label(a) for a in present], rotation=30, ha="right", fontsize=8)
+    arrow = "higher is better" if spec.higher_is_better else "lower is better"
+    ax.set_ylabel(f"{spec.label}\n({arrow})", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def box_figure(episodes: pd.DataFrame, env: str, split: str, path: Path) -> Figure | None:
+    frame = episodes[(episodes["env"] == env) & (episodes["split"] == split)]
+    metrics = [m for m in BOX_METRICS.get(env, ("return",)) if m in frame.columns]
+    if frame.empty or not metrics:
+        return None
+    sizes = sorted(frame["team_size"].unique())
+    archs = _archs(frame["arch"])
+    fig, axes = _grid(len(metrics), len(sizes), hspace=0.4)
+    for c, size in enumerate(sizes):
+        at_size = frame[frame["team_size"] == size]
+        for r, metric in enumerate(metrics):
+            ax = axes[r, c]
+            _box_panel(ax, at_size, metric, archs)
+            if r == 0:
+                ax.set_title(f"{size} robots", fontsize=10)
+    title = f"{ENV_TITLE.get(env, env)}: {SPLIT_TITLE.get(split, split)}"
+    _finish(fig, archs, path, title)
+    caption = (f"{title}: " + ", ".join(METRIC_BY_COLUMN[m].label for m in metrics) +
+               " per architecture and team size (boxes over all episodes of all seeds; dot = mean).")
+    return Figure(path, title, caption)
+
+
+def train_teams_figure(episodes: pd.DataFrame, path: Path) -> Figure | None:
+    """The paper's Fig. 2: every architecture on the training teams, one panel per env metric."""
+    frame = episodes[episodes["split"] == "train"]
+    panels = [(env, m) for env in ("hmt", "hsn") for m in BOX_METRICS[env]
+              if m in frame.columns and (frame["env"] == env).any()]
+    if not panels:
+        return None
+    archs = _archs(frame["arch"])
+    fig, axes = _grid(1, len(panels))
+    for ax, (env, metric) in zip(axes[0], panels):
+        _box_panel(ax, frame[frame["env"] == env], metric, archs)
+        ax.set_title(f"{ENV_TITLE[env]}: {METRIC_BY_COLUMN[metric].label}", fontsize=10)
+    _finish(fig, archs, path, "Evaluation on the training teams")
+    return Figure(path, "Training teams", "Every architecture evaluated on the teams it was trained on (the paper's Fig. 2).")
+
+
+def env_step_curves(episodes: pd.DataFrame, env: str) -> dict[str, dict[tuple, StepCurve]]:
+    """series column -> (split, team size, arch) -> curve, converting each series column once."""
+    is_env = (episodes["env"] == env).to_numpy()
+    keys = episodes[["split", "team_size", "arch", "seed"]]
+    out = {}
+    for s in BY_STEP:
+        if s.env != env or s.column not in episodes.columns:
+            continue
+        matrix, rows = series_matrix(episodes[s.column])  # the other env's rows are null
+        keep = is_env[rows] & ~np.isnan(matrix).all(axis=1)
+        if keep.any():
+            out[s.column] = step_curves(matrix[keep], keys.iloc[rows[keep]], s.scale)
+    return out
+
+
+def by_step_figure(curves: dict[str, dict[tuple, StepCurve]], env: str, split: str, path: Path) -> Figure | None:
+    series = [s for s in BY_STEP if s.env == env and any(k[0] == split for k in curves.get(s.column, ()))]
+    if not series:
+        return None
+    groups = {k for s in series for k in curves[s.column] if k[0] == split}
+    sizes = sorted({k[1] for k in groups})
+    archs = _archs(k[2] for k in groups)
+    one_size = len(sizes) == 1  # then the series sit side by side, not in a tall column
+    fig, axes = _grid(1, len(series)) if one_size else _grid(len(series), len(sizes), hspace=0.35)
+    for r, s in enumerate(series):
+        for c, size in enumerate(sizes):
+            ax = axes[0, r] if one_size else axes[r, c]
+            for arch in archs:
+                curve = curves[s.column].get((split, size, arch))
+                if curve is None:
+                    continue
+                t = np.arange(1, len(curve.mean) + 1)
+                ax.plot(t, curve.mean, color=arch_colour(arch), lw=1.6)
+                if curve.n_seeds > 1:
+                    ax.fill_between(t, curve.low, curve.high, color=arch_colour(arch), alpha=0.2, lw=0)
+            ax.set_xlabel("episode step", fontsize=9)
+            ax.set_ylabel(s.label, fontsize=9)
+            if s.percent_of_episodes:
+                ax.set_ylim(-3, 103)
+            ax.grid(alpha=0.3)
+            if r == 0 or one_size:
+                ax.set_title(f"{size} robots", fontsize=10)
+    title = f"{ENV_TITLE.get(env, env)}: {SPLIT_TITLE.get(split, split)}, by step"
+    _finish(fig, archs, path, title)
+    caption = (f"{title}: " + ", ".join(s.label for s in series) +
+               " (line: mean over seeds of the per-seed mean over episodes; band: 95% bootstrap CI over seeds).")
+    return Figure(path, title, caption)
+
+
+def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
+    if curves.empty:
+        return None
+    envs = [e for e in ("hmt", "hsn") if (curves["env"] == e).any()] + \
+        sorted(set(curves["env"]) - {"hmt", "hsn"})
+    archs = _archs(curves["arch"])
+    fig, axes = _grid(1, len(envs))
+    for ax, env in zip(axes[0], envs):
+        for arch in archs:
+            runs = curves[(curves["env"] == env) & (curves["arch"] == arch)]
+            if runs.empty:
+                continue
+            per_seed = [g.sort_values("step") for _, g in runs.groupby("seed")]
+            lo = max(g["step"].iloc[0] for g in per_seed)
+            hi = min(g["step"].iloc[-1] for g in per_seed)  # the range every seed has reached
+            if hi <= lo:
+                lo, hi = per_seed[0]["step"].iloc[0], per_seed[0]["step"].iloc[-1]
+                per_seed = per_seed[:1]
+            x = np.linspace(lo, hi, GRID_POINTS)
+            y = np.stack([np.interp(x, g["step"], g["return"]) for g in per_seed])
+            ax.plot(x, y.mean(axis=0), color=arch_colour(arch), lw=1.6)
+            if len(per_seed) > 1:
+                low, high = mean_ci_rows(y.T, BAND_RESAMPLES)
+                ax.fill_between(x, low, high, color=arch_colour(arch), alpha=0.2, lw=0)
+        ax.set_title(ENV_TITLE.get(env, env), fontsize=10)
+        ax.set_xlabel("env steps", fontsize=9)
+        ax.set_ylabel("team return (rollout mean)", fontsize=9)
+        ax.grid(alpha=0.3)
+    _finish(fig, archs, path, "Training curves")
+    return Figure(path, "Training curves",
+                  "Team return during training vs env steps: mean over seeds, band = 95% bootstrap CI over "
+                  "seeds, over the steps every seed has reached.")
+
+
+def _render(task: tuple) -> Figure | None:
+    fn, args = task
+    return fn(*args)
+
+
+def write_figures(episodes: pd.DataFrame, curves: pd.DataFrame, out: Path, workers: int | None = None) -> list[Figure]:
+    """Every figure the store allows. Drawing is most of the cost, so each figure becomes a task
+    with only the data it needs (small to pickle), drawn in ``workers`` processes (default: 2
+    for a large store when the machine has 2 cores, else 1)."""
+    out.mkdir(parents=True, exist_ok=True)
+    tasks: list[tuple] = [(training_figure, (curves, out / "training_curves.png"))]
+    if not episodes.empty:
+        # Box plots need only scalar columns: filtering them is cheap, the per-step lists are not.
+        slim = episodes[[c for c in ("env", "split", "team_size", "arch", "return", "steps", "overlap")
+                         if c in episodes.columns]]
+        tasks.append((train_teams_figure, (slim[slim["split"] == "train"], out / "train_teams.png")))
+        splits = set(slim["split"].unique())
+        for env in sorted(slim["env"].unique()):
+            step = env_step_curves(episodes, env)
+            for split in [s for s in SPLITS if s in splits]:
+                if split != "train":  # the training teams' boxes are train_teams.png
+                    part = slim[(slim["env"] == env) & (slim["split"] == split)]
+                    tasks.append((box_figure, (part, env, split, out / f"{env}_{split}_boxes.png")))
+                step_split = {col: {k: v for k, v in c.items() if k[0] == split} for col, c in step.items()}
+                tasks.append((by_step_figure, (step_split, env, split, out / f"{env}_{split}_by_step.png")))
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1) if len(episodes) > 50_000 else 1
+    if workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers) as pool:
+            figures = list(pool.map(_render, tasks))
+    else:
+        figures = [_render(t) for t in tasks]
+    return [f for f in figures if f is not None]

@@ -1,0 +1,233 @@
+"""From the store to DataFrames: episode rows from the MCAP files, training curves from the logs.
+
+Files are read one at a time, so a corrupt or truncated file drops only itself (named in a
+warning); missing runs and splits are listed, never fatal.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from capcli.errors import UserError
+from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
+from capcli.store.runs import RunDir, find_runs
+
+log = logging.getLogger("capcli.report")
+
+STEP_COLUMN = "time/total_timesteps"
+RETURN_COLUMN = "rollout/ep_return_mean"
+LIST_COLUMNS = (
+    "connected_by_step", "quota_met_by_step", "lumber_remaining_by_step", "concrete_remaining_by_step",
+    "capabilities", "ids",
+)
+
+
+@dataclass
+class StoreData:
+    store: Path
+    experiment: str
+    runs: list[RunDir]
+    episodes: pd.DataFrame
+    curves: pd.DataFrame                                   # env, arch, seed, step, return
+    files: list[Path] = field(default_factory=list)        # episode files read
+    warnings: list[str] = field(default_factory=list)      # unreadable files and logs
+    missing: list[str] = field(default_factory=list)       # runs / splits that do not exist
+    notes: list[str] = field(default_factory=list)         # everything else worth telling
+
+
+def resolve_experiment(store: Path, experiment: str | None) -> str:
+    """The experiment to report: the one asked for, the only one, or 'default' among several."""
+    if not store.exists():
+        raise UserError(f"no store at {store}; train and evaluate first, or pass --store PATH")
+    if not store.is_dir():
+        raise UserError(f"--store {store} is a file, not a store folder")
+    names = sorted({run.experiment for run in find_runs(store)})
+    if experiment is not None:
+        if experiment not in names:
+            have = ", ".join(names) or "none"
+            raise UserError(f"no experiment {experiment!r} in {store} (experiments there: {have})")
+        return experiment
+    if len(names) == 1:
+        return names[0]
+    if not names:
+        raise UserError(f"no runs in {store}; run `capcli train` and `capcli evaluate` first")
+    if "default" in names:
+        return "default"
+    raise UserError(f"{store} holds several experiments ({', '.join(names)}); pick one with --experiment NAME")
+
+
+def load_store(store: Path, experiment: str) -> StoreData:
+    runs = find_runs(store, experiment=experiment)
+    data = StoreData(store, experiment, runs, pd.DataFrame(), pd.DataFrame())
+    data.missing += _missing_runs(runs)
+    data.episodes = _read_episode_files(runs, data)
+    data.curves = _read_curves(runs, data)
+    by_status: dict[str, list[str]] = {}
+    for run in runs:
+        by_status.setdefault(run.status, []).append(f"{run.env}/{run.arch}/seed_{run.seed}")
+    for status, names in sorted(by_status.items()):
+        if status != "done":
+            shown = ", ".join(names[:12]) + (f" and {len(names) - 12} more" if len(names) > 12 else "")
+            data.notes.append(f"{len(names)} run(s) with status {status!r} (results may be partial): {shown}")
+    return data
+
+
+def _missing_runs(runs: list[RunDir]) -> list[str]:
+    """Runs absent from the env x arch x seed grid spanned by the runs that exist."""
+    have = {(r.env, r.arch, r.seed) for r in runs}
+    archs = sorted({r.arch for r in runs} | set(ARCH_ORDER), key=arch_sort_key)
+    seeds = sorted({r.seed for r in runs})
+    envs = {r.env for r in runs}
+    out = [f"no runs of {env} at all" for env in ENVS if env not in envs]
+    for env in sorted(envs):
+        for arch in archs:
+            absent = [s for s in seeds if (env, arch, s) not in have]
+            if len(absent) == len(seeds):
+                out.append(f"no runs of {env}/{arch}")
+            elif absent:
+                out.append(f"missing runs {env}/{arch} seed " + ", ".join(map(str, absent)))
+    return out
+
+
+def _read_episode_files(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
+    jobs = []
+    for run in runs:
+        absent = []
+        for split in SPLITS:
+            if run.eval_path(split).exists():
+                jobs.append((run, split))
+            elif applies(run.env, split, run.arch):
+                absent.append(split)
+        if absent:
+            data.missing.append(f"{run.name}: no evaluation of split " + ", ".join(absent))
+    tables = []
+    for (run, split), (kind, result) in zip(jobs, _map(_read_one, jobs)):
+        path = run.eval_path(split)
+        if kind == "error":  # an unreadable file drops itself, never the report
+            message = f"skipped unreadable episode file {path}: {result}"
+            log.warning(message)
+            data.warnings.append(message)
+        elif result.num_rows == 0:
+            data.notes.append(f"{path} holds no episodes")
+        else:
+            tables.append(result)
+            data.files.append(path)
+    if not tables:
+        return pd.DataFrame(columns=["experiment", "env", "arch", "seed", "split", "team_size", "file"])
+    table = pa.concat_tables(_unify(tables), promote_options="permissive")
+    return table.to_pandas(types_mapper=lambda t: pd.ArrowDtype(t) if pa.types.is_list(t) else None)
+
+
+def _map(fn, jobs: list) -> list:
+    """Decoding JSON is the cost of a report: spread files over the cores for a large store."""
+    workers = min(len(jobs) // 8, os.cpu_count() or 1, 4)
+    if workers < 2:
+        return [fn(job) for job in jobs]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers) as pool:
+        return list(pool.map(fn, jobs, chunksize=4))
+
+
+def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
+    """One file -> ("ok", Arrow table) or ("error", message); runs in a worker process."""
+    from capcli.store.episodes import read_episodes
+
+    run, split = job
+    path = run.eval_path(split)
+    try:
+        frame = read_episodes([path])
+    except Exception as err:  # noqa: BLE001  any failure of one file is that file's, named
+        return "error", f"{type(err).__name__}: {err}"
+    if frame.empty:
+        return "ok", pa.table({})
+    frame = _arrow_lists(_with_identity(frame, run, split, path))
+    return "ok", pa.Table.from_pandas(frame, preserve_index=False)
+
+
+def _unify(tables: list[pa.Table]) -> list[pa.Table]:
+    """Columns whose list types differ between files (e.g. capabilities of 1-D and 2-D robots)
+    become JSON text in every file, so the tables concatenate."""
+    types: dict[str, set] = {}
+    for t in tables:
+        for f in t.schema:
+            types.setdefault(f.name, set()).add(f.type)
+    clash = [name for name, ts in types.items() if len(ts) > 1 and any(pa.types.is_list(x) for x in ts)]
+    if not clash:
+        return tables
+    out = []
+    for t in tables:
+        for name in clash:
+            if name in t.column_names:
+                text = pa.array([None if v is None else json.dumps(v) for v in t[name].to_pylist()], pa.string())
+                t = t.set_column(t.column_names.index(name), name, text)
+        out.append(t)
+    return out
+
+
+def _with_identity(frame: pd.DataFrame, run: RunDir, split: str, path: Path) -> pd.DataFrame:
+    """Fill identity columns the file's metadata lacks from the run folder (the layout is truth)."""
+    fallback = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed, "split": split}
+    for key, value in fallback.items():
+        if key not in frame.columns:
+            frame[key] = value
+        else:
+            frame[key] = frame[key].where(frame[key].notna(), value)
+    frame["seed"] = frame["seed"].astype(int)
+    frame["team_size"] = frame["team_size"].astype(int)
+    frame["file"] = str(path)
+    return frame
+
+
+def _arrow_lists(episodes: pd.DataFrame) -> pd.DataFrame:
+    """Per-step series and team columns as Arrow lists: converted once, then parquet and the
+    step figures read them without touching Python objects again."""
+    for col in LIST_COLUMNS:
+        if col not in episodes.columns or episodes[col].dtype != object:
+            continue
+        values = episodes[col].to_numpy(object)
+        try:
+            arr = pa.array(values, from_pandas=True)
+        except (pa.ArrowInvalid, pa.ArrowTypeError):  # ragged nesting: keep JSON text
+            episodes[col] = [None if v is None or v is np.nan else json.dumps(v) for v in values]
+            continue
+        episodes[col] = pd.Series(pd.arrays.ArrowExtensionArray(arr), index=episodes.index)
+    return episodes
+
+
+def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
+    frames = []
+    for run in runs:
+        path = run.train_dir / "progress.csv"
+        if not path.exists():
+            data.notes.append(f"{run.name}: no training log (train/progress.csv)")
+            continue
+        try:
+            curve = pd.read_csv(path, usecols=lambda c: c in (STEP_COLUMN, RETURN_COLUMN))
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
+            message = f"skipped unreadable training log {path}: {err}"
+            log.warning(message)
+            data.warnings.append(message)
+            continue
+        if STEP_COLUMN not in curve.columns or RETURN_COLUMN not in curve.columns:
+            data.notes.append(f"{path} has no {STEP_COLUMN!r} / {RETURN_COLUMN!r} columns: no training curve")
+            continue
+        curve = curve.apply(pd.to_numeric, errors="coerce").dropna()
+        if curve.empty:
+            data.notes.append(f"{path} has no logged returns yet")
+            continue
+        frames.append(pd.DataFrame({
+            "env": run.env, "arch": run.arch, "seed": run.seed,
+            "step": curve[STEP_COLUMN].to_numpy(float), "return": curve[RETURN_COLUMN].to_numpy(float),
+        }))
+    if not frames:
+        return pd.DataFrame(columns=["env", "arch", "seed", "step", "return"])
+    return pd.concat(frames, ignore_index=True)

@@ -1,0 +1,108 @@
+"""What the report knows about the study: architectures (order, labels, colours), splits, metrics.
+
+One table each, so every figure, table and claim uses the same order, names and colours.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+
+class Arch(NamedTuple):
+    key: str
+    label: str
+    colour: str
+    capability_aware: bool
+
+
+# Okabe-Ito colours (colour-blind safe): warm for ID baselines, cool for capability-aware ones.
+ARCHS: tuple[Arch, ...] = (
+    Arch("id_mlp", "ID(MLP)", "#E69F00", False),
+    Arch("id_gnn", "ID(GNN)", "#D55E00", False),
+    Arch("ca_mlp", "CA(MLP)", "#56B4E9", True),
+    Arch("ca_gnn", "CA(GNN)", "#009E73", True),
+    Arch("ca_cc_gnn", "CA+CC(GNN)", "#0072B2", True),
+)
+ARCH_ORDER: tuple[str, ...] = tuple(a.key for a in ARCHS)
+ARCH_LABEL: dict[str, str] = {a.key: a.label for a in ARCHS}
+ARCH_COLOUR: dict[str, str] = {a.key: a.colour for a in ARCHS}
+ID_ARCHS: tuple[str, ...] = tuple(a.key for a in ARCHS if not a.capability_aware)
+CA_ARCHS: tuple[str, ...] = tuple(a.key for a in ARCHS if a.capability_aware)
+OTHER_COLOUR = "#777777"  # an arch the study does not know still gets drawn
+
+SPLITS: tuple[str, ...] = ("train", "new-teams", "new-robots", "large-teams")
+SPLIT_TITLE: dict[str, str] = {
+    "train": "training teams",
+    "new-teams": "new teams",
+    "new-robots": "new robots",
+    "large-teams": "large teams",
+}
+ENVS: tuple[str, ...] = ("hmt", "hsn")
+ENV_TITLE: dict[str, str] = {"hmt": "HMT", "hsn": "HSN"}
+
+
+def arch_label(key: str) -> str:
+    return ARCH_LABEL.get(key, key)
+
+
+def arch_colour(key: str) -> str:
+    return ARCH_COLOUR.get(key, OTHER_COLOUR)
+
+
+def arch_sort_key(key: str) -> tuple[int, str]:
+    return (ARCH_ORDER.index(key) if key in ARCH_ORDER else len(ARCH_ORDER), key)
+
+
+def applies(env: str, split: str, arch: str) -> bool:
+    """ID baselines have no ID for a robot never seen in training, so they skip new-robots."""
+    return not (split == "new-robots" and arch in ID_ARCHS)
+
+
+class Metric(NamedTuple):
+    column: str          # episode column
+    label: str           # axis / table label
+    env: str | None      # None: every env
+    scale: float         # bool columns x 100 -> percent
+    higher_is_better: bool
+
+
+METRICS: tuple[Metric, ...] = (
+    Metric("return", "team return", None, 1.0, True),
+    Metric("steps", "episode steps", None, 1.0, False),
+    Metric("steps_to_quota", "steps to meet quota", "hmt", 1.0, False),
+    Metric("quota_met", "% quota met", "hmt", 100.0, True),
+    Metric("surplus", "surplus delivered", "hmt", 1.0, False),
+    Metric("overlap", "pairwise overlap", "hsn", 1.0, False),
+    Metric("connected_final", "% fully connected (last step)", "hsn", 100.0, True),
+    Metric("connected_frac", "fraction of steps connected", "hsn", 1.0, True),
+    Metric("violations", "violations", "hsn", 1.0, False),
+    Metric("collisions", "collisions", "hsn", 1.0, False),
+    Metric("boundary_violations", "boundary violations", "hsn", 1.0, False),
+)
+METRIC_BY_COLUMN: dict[str, Metric] = {m.column: m for m in METRICS}
+
+
+def env_metrics(env: str) -> tuple[Metric, ...]:
+    return tuple(m for m in METRICS if m.env in (None, env))
+
+
+class Series(NamedTuple):
+    """A per-step series column and how to show it (mean over episodes, in percent)."""
+
+    column: str
+    label: str
+    env: str
+    scale: float
+    percent_of_episodes: bool  # a share of episodes: the axis shows 0..100 whatever the data
+
+
+# Remaining quota is a fraction of the quota (negative = over-provision), as envs/hmt.py reports it.
+BY_STEP: tuple[Series, ...] = (
+    Series("quota_met_by_step", "% episodes with quota met", "hmt", 100.0, True),
+    Series("lumber_remaining_by_step", "% lumber quota remaining", "hmt", 100.0, False),
+    Series("concrete_remaining_by_step", "% concrete quota remaining", "hmt", 100.0, False),
+    Series("connected_by_step", "% fully connected", "hsn", 100.0, True),
+)
+
+# The metrics drawn as box plots per split and team size, as in the paper's figures.
+BOX_METRICS: dict[str, tuple[str, ...]] = {"hmt": ("return", "steps"), "hsn": ("return", "overlap")}

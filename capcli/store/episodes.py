@@ -1,0 +1,215 @@
+"""Episode files: one MCAP per run and split, the canonical record of every evaluation episode.
+
+Layout (DESIGN.md §7). Topics, JSON-encoded with JSON Schema schemas except ``/scene``:
+
+- ``/episode``: one summary per episode (team, capabilities, ids, return, steps, env metrics,
+  per-step series). Written after the ``/state`` of its batch, into chunks of its own, so a
+  reader that asks only for ``/episode`` never decompresses per-step data.
+- ``/state``: per episode, one message per step ``t = 0..steps``: the state after ``t`` steps
+  and the actions and team reward of step ``t`` (``null`` at ``t = 0``, the reset state).
+- ``/scene``: ``foxglove.SceneUpdate`` (protobuf, the official schema) for Foxglove's 3D panel.
+
+log_time is simulated time: episodes are laid end to end (one step of gap between them), so it
+increases through the file and each summary carries its episode's ``[log_time_start,
+log_time_end]`` range, which is how ``iter_steps`` seeks one episode. A metadata record named
+``capcli`` holds the run's config, versions, split, split seed and the sampled teams.
+
+Files are written under a temporary name and renamed when complete; ``repair`` salvages the
+complete episodes of a file cut short some other way (a copy interrupted, a full disk).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from capcli import __version__
+from capcli.store.atomic import publish
+from capcli.store.episodes_format import (
+    CHUNK_SIZE,
+    EPISODE_SCHEMA,
+    EPISODE_TOPIC,
+    METADATA_NAME,
+    SCENE_TOPIC,
+    STATE_DECIMALS,
+    STATE_SCHEMA,
+    STATE_TOPIC,
+    EpisodeFileError,
+    encode_json,
+    metadata_strings,
+)
+
+@dataclass
+class EpisodeSteps:
+    """The per-step record of one episode of ``L`` steps with ``N`` robots (time-major)."""
+
+    positions: np.ndarray  # (L+1, N, 2): reset state, then after each step
+    velocities: np.ndarray  # (L+1, N, 2)
+    actions: np.ndarray  # (L, N) int
+    rewards: np.ndarray  # (L,) team reward
+    loads: np.ndarray  # (L+1, N, K); K = 0 for HSN
+
+    @property
+    def length(self) -> int:
+        return len(self.rewards)
+
+
+class EpisodeWriter:
+    """Streams episodes into ``path`` (a temporary sibling until ``close``; removed on error).
+
+    ``with EpisodeWriter(path, metadata, step_seconds=dt) as w: w.write_batch(summaries, steps,
+    scenes)``. ``metadata`` is the ``capcli`` record (capcli version and git revision are
+    added); its ``env`` and ``world`` (arena, zones) shape the ``/scene`` frames. Each batch's
+    ``/episode`` messages go into chunks of their own after its ``/state`` and ``/scene`` messages.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any], step_seconds: float = 1.0):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        self._tmp = Path(tmp)
+        self._file = os.fdopen(fd, "wb")
+        self._closed = False
+        try:
+            self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library=f"capcli/{__version__}")
+            self._writer.add_metadata(METADATA_NAME, metadata_strings(metadata))
+        except BaseException:
+            self.abort()
+            raise
+        self.world = metadata.get("world")
+        self.env = str(metadata.get("env", ""))
+        self.step_ns = int(round(step_seconds * 1e9))
+        self.num_episodes = 0
+        self._clock = 0
+        self._channels = {
+            EPISODE_TOPIC: self._json_channel(EPISODE_TOPIC, EPISODE_SCHEMA),
+            STATE_TOPIC: self._json_channel(STATE_TOPIC, STATE_SCHEMA),
+        }
+        self._scene_channel: int | None = None
+
+    def _json_channel(self, topic: str, schema: dict[str, Any]) -> int:
+        schema_id = self._writer.register_schema(schema["title"], "jsonschema", encode_json(schema).encode())
+        return self._writer.register_channel(topic, "json", schema_id)
+
+    def _scene(self) -> int:
+        if self._scene_channel is None:
+            from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+            from mcap_protobuf.schema import register_schema
+
+            schema_id = register_schema(self._writer, SceneUpdate)
+            self._scene_channel = self._writer.register_channel(SCENE_TOPIC, "protobuf", schema_id)
+        return self._scene_channel
+
+    def write_batch(
+        self,
+        summaries: Sequence[dict[str, Any]],
+        steps: Sequence[EpisodeSteps] | None = None,
+        scenes: Sequence[bool] | None = None,
+    ) -> None:
+        """Append episodes: ``summaries[i]`` and optionally its ``steps[i]`` (``scenes[i]``: draw it)."""
+        if steps is not None and len(steps) != len(summaries):
+            raise ValueError(f"got {len(summaries)} summaries but {len(steps)} step records")
+        records = []
+        for i, summary in enumerate(summaries):
+            length = int(summary.get("steps", 0))
+            start = self._clock
+            record = dict(summary, episode_index=self.num_episodes, log_time_start=start, log_time_end=start + length * self.step_ns)
+            if steps is not None:
+                if steps[i].length != length:
+                    raise ValueError(f"episode {self.num_episodes}: summary says {length} steps, record has {steps[i].length}")
+                self._write_states(record, steps[i], scene=bool(scenes[i]) if scenes is not None else False)
+            records.append(record)
+            self.num_episodes += 1
+            self._clock = record["log_time_end"] + self.step_ns
+        # Close the open per-step chunk so the summaries land in chunks of their own.
+        self._writer.flush()
+        channel = self._channels[EPISODE_TOPIC]
+        for record in records:
+            t = record["log_time_end"]
+            self._writer.add_message(channel, t, encode_json(record).encode(), t)
+        self._writer.flush()
+
+    def _write_states(self, record: dict[str, Any], steps: EpisodeSteps, scene: bool) -> None:
+        k, start = record["episode_index"], record["log_time_start"]
+        positions = np.round(steps.positions.astype(np.float64), STATE_DECIMALS).tolist()
+        velocities = np.round(steps.velocities.astype(np.float64), STATE_DECIMALS).tolist()
+        loads = np.round(steps.loads.astype(np.float64), STATE_DECIMALS).tolist()
+        actions = [None, *np.asarray(steps.actions, dtype=np.int64).tolist()]
+        rewards = [None, *np.asarray(steps.rewards, dtype=np.float64).tolist()]
+        channel, add = self._channels[STATE_TOPIC], self._writer.add_message
+        if scene:
+            from capcli.store.episodes_scene import SceneFrames
+
+            scene_channel, frames = self._scene(), SceneFrames(self.env, self.world, record.get("capabilities", []), k)
+        for t in range(steps.length + 1):
+            now = start + t * self.step_ns
+            message = {
+                "episode_index": k, "step": t, "positions": positions[t], "velocities": velocities[t],
+                "actions": actions[t], "reward": rewards[t], "loads": loads[t],
+            }
+            add(channel, now, encode_json(message).encode(), now)
+            if scene:
+                add(scene_channel, now, frames.frame(now, t, positions[t], loads[t]), now)
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes), fsync it and move it to its final name."""
+        if self._closed:
+            return
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        publish(self._tmp, self.path)
+        self._closed = True
+
+    def abort(self) -> None:
+        if self._closed:
+            return
+        self._file.close()
+        self._tmp.unlink(missing_ok=True)
+        self._closed = True
+
+    def __enter__(self) -> "EpisodeWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def write_episode_file(
+    path: str | Path,
+    metadata: dict[str, Any],
+    summaries: list[dict[str, Any]],
+    steps: list[dict[str, Any]] | None = None,
+    scenes: Sequence[bool] | str | None = None,
+    step_seconds: float = 1.0,
+) -> Path:
+    """Write a whole file at once. ``steps[i]``: dict of ``EpisodeSteps`` fields for episode i;
+    ``scenes``: per-episode flags, or 'all' / 'none'."""
+    records = [s if isinstance(s, EpisodeSteps) else EpisodeSteps(**{k: np.asarray(v) for k, v in s.items()}) for s in steps] if steps else None
+    if isinstance(scenes, str):
+        scenes = [scenes == "all"] * len(summaries)
+    with EpisodeWriter(path, metadata, step_seconds=step_seconds) as writer:
+        writer.write_batch(summaries, records, scenes)
+    return Path(path)
+
+
+# Reading and repair live in their own modules; re-exported here so callers need one import.
+from capcli.store.episodes_read import count_episodes, iter_steps, read_episodes, read_metadata, read_summaries  # noqa: E402
+from capcli.store.episodes_repair import repair  # noqa: E402  (re-exported: cli.py imports it from here)
+
+__all__ = [
+    "EPISODE_TOPIC", "SCENE_TOPIC", "STATE_TOPIC", "count_episodes", "EpisodeFileError", "EpisodeSteps", "EpisodeWriter", "iter_steps", "read_episodes",
+    "read_metadata", "read_summaries", "repair", "write_episode_file",
+]

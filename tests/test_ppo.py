@@ -1,0 +1,196 @@
+"""PPO end to end with tiny budgets: checkpoints, determinism, resume, logging, learning."""
+
+import csv
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from capcli.envs import make_env
+from capcli.envs.teams import training_teams
+from capcli.ppo import act, load_actor, train
+from capcli.ppo_math import clipped_policy_loss
+from capcli.schema import AlgoConfig, TrainConfig
+
+torch.set_num_threads(1)
+
+
+def tiny(env: str = "hsn", arch: str = "ca_cc_gnn", **algo) -> TrainConfig:
+    base = dict(total_steps=6 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=2, update_epochs=2,
+                checkpoint_every=2 * 8 * 16)
+    base.update(algo)
+    cfg = TrainConfig()
+    cfg.env.name, cfg.arch.name, cfg.seed = env, arch, 3
+    cfg.algo = AlgoConfig(**base)
+    return cfg
+
+
+def load(path: Path) -> dict:
+    return torch.load(path, weights_only=True)
+
+
+def same_state(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_clip_objective_by_hand():
+    # ratios e^0.5=1.649 (clipped to 1.2 for A>0), e^-0.5=0.607 (clipped to 0.8 for A<0 -> max picks 0.8),
+    # 1.0. losses: -min(1.649*2, 1.2*2) = -2.4; A=-1, r=.607: max(.607, .8) = .8; A=3, r=1: -3.
+    new = torch.tensor([0.5, -0.5, 0.0])
+    old = torch.zeros(3)
+    adv = torch.tensor([2.0, -1.0, 3.0])
+    out = clipped_policy_loss(new, old, adv, clip=0.2)
+    assert out.loss.item() == pytest.approx((-2.4 + 0.8 - 3.0) / 3)
+    assert out.clip_fraction.item() == pytest.approx(2 / 3)
+    expected_kl = ((math.exp(0.5) - 1 - 0.5) + (math.exp(-0.5) - 1 + 0.5)) / 3
+    assert out.approx_kl.item() == pytest.approx(expected_kl)
+    # Inside the clip range the gradient is the plain policy gradient -A * ratio.
+    new = torch.tensor([0.1], requires_grad=True)
+    clipped_policy_loss(new, torch.zeros(1), torch.tensor([2.0]), 0.2).loss.backward()
+    assert new.grad.item() == pytest.approx(-2.0 * math.exp(0.1))
+
+
+@pytest.mark.parametrize("env, arch, advantage", [("hsn", "ca_cc_gnn", "gae"), ("hmt", "id_mlp", "nstep")])
+def test_checkpoints_logs_and_act(tmp_path, env, arch, advantage):
+    cfg = tiny(env, arch, advantage=advantage, target_update_every=2)
+    seen = []
+    result = train(cfg, tmp_path, on_progress=seen.append)
+    assert (result.steps, result.updates, result.resumed) == (6 * 128, 6, False)
+    assert [p["updates"] for p in seen] == [1, 2, 3, 4, 5, 6]
+    assert seen[-1]["steps"] == seen[-1]["total_steps"] == 768
+    files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
+    events = [f for f in files if f.startswith("train/events.out.tfevents")]
+    assert len(events) == 1  # TensorBoard
+    assert sorted(set(files) - set(events)) == ["checkpoints/final.pt", "checkpoints/latest.pt", "train/progress.csv"]
+    ckpt = load(tmp_path / "checkpoints" / "final.pt")  # weights_only: no pickled objects
+    assert ckpt["meta"]["arch"] == arch and ckpt["meta"]["steps"] == 768 and ckpt["meta"]["team_size"] == 4
+    assert set(ckpt["meta"]) >= {"arch", "env", "variant", "obs_dim", "cap_dim", "hidden", "team_size", "steps"}
+    rows = list(csv.DictReader((tmp_path / "train" / "progress.csv").open()))
+    assert [int(r["time/total_timesteps"]) for r in rows] == [128 * k for k in range(1, 7)]
+    metric = "rollout/overlap_mean" if env == "hsn" else "rollout/quota_met_mean"
+    for key in ("rollout/ep_return_mean", "rollout/ep_len_mean", "train/approx_kl", "train/policy_loss",
+                "train/value_loss", "train/entropy", "time/sps", metric):
+        assert key in rows[0]
+    assert math.isfinite(float(rows[-1]["train/value_loss"]))
+
+    actor, meta = load_actor(tmp_path / "checkpoints" / "final.pt")
+    assert not actor.training and meta == ckpt["meta"]
+    e = make_env(env, 5, 4)
+    obs = e.reset(training_teams(env))
+    greedy = act(actor, obs, e.team, e.adjacency)
+    assert greedy.shape == (5, 4) and greedy.dtype == torch.long
+    assert torch.equal(greedy, act(actor, obs, e.team, e.adjacency))
+    s1 = act(actor, obs, e.team, e.adjacency, greedy=False, generator=torch.Generator().manual_seed(1))
+    s2 = act(actor, obs, e.team, e.adjacency, greedy=False, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(s1, s2)
+
+
+def test_same_seed_same_weights_other_seed_other_weights(tmp_path):
+    cfg = tiny(total_steps=2 * 128)
+    train(cfg, tmp_path / "a")
+    train(cfg, tmp_path / "b")
+    train(dataclasses.replace(cfg, seed=4), tmp_path / "c")
+    a, b, c = (load(tmp_path / k / "checkpoints" / "final.pt")["actor"] for k in "abc")
+    assert same_state(a, b)
+    assert not same_state(a, c)
+
+
+class Interrupt(Exception):
+    pass
+
+
+@pytest.mark.parametrize("env, advantage", [("hsn", "gae"), ("hmt", "nstep")])
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, env, advantage):
+    # 20-step rollouts: episodes (81 and 100 steps) end mid-rollout and straddle checkpoints.
+    per_update = 8 * 20
+    cfg = tiny(env, advantage=advantage, target_update_every=3, num_steps=20, total_steps=6 * per_update,
+               checkpoint_every=2 * per_update)
+    train(cfg, tmp_path / "straight")
+
+    def stop_at_5(progress):
+        if progress["updates"] == 5:  # after the checkpoint at update 4: updates 5 are lost
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train(cfg, tmp_path / "broken", on_progress=stop_at_5)
+    assert not (tmp_path / "broken" / "checkpoints" / "final.pt").exists()
+    assert load(tmp_path / "broken" / "checkpoints" / "latest.pt")["counters"]["updates"] == 4
+    result = train(cfg, tmp_path / "broken")
+    assert result.resumed and result.updates == 6
+    straight = load(tmp_path / "straight" / "checkpoints" / "final.pt")
+    resumed = load(tmp_path / "broken" / "checkpoints" / "final.pt")
+    for key in ("actor", "critic", "target_critic", "env", "resampler", "obs"):
+        part_a, part_b = straight[key], resumed[key]
+        assert same_state(part_a, part_b) if isinstance(part_a, dict) else torch.equal(part_a, part_b), key
+    assert not math.isnan(straight["stats"]["last"]["return"])
+    assert straight["stats"]["last"] == resumed["stats"]["last"]
+    rows = list(csv.DictReader((tmp_path / "broken" / "train" / "progress.csv").open()))
+    assert [int(r["time/total_timesteps"]) for r in rows] == [per_update * k for k in range(1, 7)]  # no duplicates
+
+
+def test_finished_run_resumes_to_a_larger_budget(tmp_path):
+    cfg = tiny(total_steps=2 * 128)
+    train(cfg, tmp_path)
+    again = train(cfg, tmp_path)
+    assert again.resumed and again.updates == 2
+    longer = train(dataclasses.replace(cfg, algo=dataclasses.replace(cfg.algo, total_steps=3 * 128)), tmp_path)
+    assert longer.updates == 3 and load(tmp_path / "checkpoints" / "final.pt")["meta"]["steps"] == 384
+
+
+def test_resume_refuses_another_setup(tmp_path):
+    cfg = tiny(total_steps=128)
+    train(cfg, tmp_path)
+    other = dataclasses.replace(cfg, arch=dataclasses.replace(cfg.arch, name="ca_gnn"))
+    with pytest.raises(ValueError, match="arch: checkpoint 'ca_cc_gnn', config 'ca_gnn'"):
+        train(other, tmp_path)
+
+
+def test_bad_settings_are_named(tmp_path):
+    with pytest.raises(ValueError, match="'gae' or 'nstep'"):
+        train(tiny(total_steps=128, advantage="td"), tmp_path / "a")
+    with pytest.raises(ValueError, match="integers >= 1: num_minibatches=0"):
+        train(tiny(total_steps=128, num_minibatches=0), tmp_path / "d")
+    with pytest.raises(ValueError, match="exceeds the rollout's num_envs x num_steps = 128 rows"):
+        train(tiny(total_steps=128, num_minibatches=129), tmp_path / "e")
+    cfg = tiny(total_steps=128)
+    cfg.arch.name = "mlp"
+    with pytest.raises(ValueError, match="valid: id_mlp"):
+        train(cfg, tmp_path / "b")
+    if not torch.cuda.is_available():
+        cfg = tiny(total_steps=128)
+        cfg.device = "cuda"
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            train(cfg, tmp_path / "c")
+
+
+def team_return(actor, env_name: str, episodes: int = 4, seed: int = 99) -> float:
+    """Mean greedy team return on the 5 training teams (random actions if ``actor`` is None)."""
+    teams = training_teams(env_name).repeat_interleave(episodes)
+    env = make_env(env_name, teams.num_envs, 4, seed=seed)
+    obs = env.reset(teams)
+    g = torch.Generator().manual_seed(seed)
+    total = torch.zeros(teams.num_envs)
+    alive = torch.ones(teams.num_envs, dtype=torch.bool)
+    for _ in range(env.max_steps):
+        if actor is None:
+            actions = torch.randint(0, 5, (teams.num_envs, 4), generator=g)
+        else:
+            actions = act(actor, obs, env.team, env.adjacency)
+        result = env.step(actions)
+        total += result.reward * alive
+        alive &= ~result.done
+        obs = result.obs
+    return float(total.mean())
+
+
+def test_ca_cc_gnn_learns_hsn(tmp_path):
+    cfg = tiny(total_steps=100_000, num_envs=64, num_steps=81, num_minibatches=4, update_epochs=4,
+               checkpoint_every=10**9)
+    cfg.seed = 0
+    train(cfg, tmp_path)
+    actor, _ = load_actor(tmp_path / "checkpoints" / "final.pt")
+    random_return, trained_return = team_return(None, "hsn"), team_return(actor, "hsn")
+    # Measured (seeds 0, 1, 2): random -316, trained -172, -204, -174 after 100k steps.
+    assert trained_return > random_return + 80.0, (random_return, trained_return)
