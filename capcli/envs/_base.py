@@ -167,6 +167,15 @@ class BatchedEnv:
     # --- shared views ----------------------------------------------------------------------
 
     @property
+    def positions(self) -> torch.Tensor:
+        """(B, N, 2) robot positions; subclasses keep them in ``_pos``."""
+        return self._pos
+
+    @property
+    def velocities(self) -> torch.Tensor:
+        return self._vel
+
+    @property
     def step_count(self) -> torch.Tensor:
         return self._steps
 

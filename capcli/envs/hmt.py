@@ -84,14 +84,6 @@ class HMTEnv(BatchedEnv):
         super().__init__(num_envs, team_size, **kw)
 
     @property
-    def positions(self) -> torch.Tensor:
-        return self._pos
-
-    @property
-    def velocities(self) -> torch.Tensor:
-        return self._vel
-
-    @property
     def loads(self) -> torch.Tensor:
         return self._load
 

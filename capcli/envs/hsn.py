@@ -137,14 +137,6 @@ class HSNEnv(BatchedEnv):
         super().__init__(num_envs, team_size, **kw)
 
     @property
-    def positions(self) -> torch.Tensor:
-        return self._pos
-
-    @property
-    def velocities(self) -> torch.Tensor:
-        return self._vel
-
-    @property
     def loads(self) -> torch.Tensor:
         return self._no_loads
 
