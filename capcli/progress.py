@@ -35,7 +35,7 @@ class TrainProgress:
 
     def _start_bar(self) -> None:
         self._progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("[bold]{task.description}"), BarColumn(bar_width=20), MofNCompleteColumn(),
             TextColumn("{task.fields[sps]:>8} steps/s  return {task.fields[ret]}"), TimeElapsedColumn(),
             console=self.console, transient=False,
         )

@@ -18,6 +18,7 @@ from capcli.report.spec import ARCH_ORDER, applies
 
 HSN_STEPS = 81
 HMT_STEPS = 100
+CAP_DIM = {"hmt": 2, "hsn": 1}
 SIZES = {"train": (4,), "new-teams": (3, 4, 5), "new-robots": (3, 4, 5), "large-teams": (8, 10, 15)}
 
 # Mean return and steps (HMT) per env x split x arch, shaped so that every claim C1..C7 holds.
@@ -67,25 +68,27 @@ def synth_episodes(
         row = {
             "split": split, "team_index": team_index, "team_size": size,
             "episode": np.tile(np.arange(episodes), teams), "episode_index": np.arange(n),
-            "capabilities": [[0.5] * size] * n, "ids": [list(range(size))] * n, "return": ret,
+            # (N, C) per team as the writer stores them: C = 2 for HMT (lumber, concrete), 1 for HSN.
+            "capabilities": [[[0.5] * CAP_DIM[env]] * size] * n, "ids": [list(range(size))] * n, "return": ret,
         }
         if env == "hmt":
             steps = np.clip(np.round(means["steps"] * (1 + offset[1]) + rng.normal(0, 5.0, n)), 5, HMT_STEPS)
             met = steps < HMT_STEPS
             t = np.arange(HMT_STEPS)[None, :]
-            frac_left = np.clip(1 - (t + 1) / steps[:, None], 0, 1)  # linear delivery until done
+            # linear delivery until done; 6 decimals, as evaluate stores them
+            frac_left = np.round(np.clip(1 - (t + 1) / steps[:, None], 0, 1), 6)
             row.update(
                 steps=steps.astype(int), steps_to_quota=steps.astype(int), quota_met=met,
                 surplus=np.abs(rng.normal(0, 0.2, n)), quota_lumber=np.full(n, 4), quota_concrete=np.full(n, 3),
                 quota_met_by_step=list((t + 1 >= steps[:, None]) & met[:, None]),
-                lumber_remaining_by_step=list(frac_left), concrete_remaining_by_step=list(frac_left * 0.9),
+                lumber_remaining_by_step=list(frac_left), concrete_remaining_by_step=list(np.round(frac_left * 0.9, 6)),
             )
         else:
             connect_at = rng.integers(5, 120, n)  # beyond 80: never connected
             t = np.arange(HSN_STEPS)[None, :]
             by_step = t >= connect_at[:, None]
-            coll = rng.poisson(0.2, n)
-            bound = rng.poisson(0.1, n)
+            coll = rng.poisson(0.2, n).astype(float)  # evaluate sums float series: counts arrive as floats
+            bound = rng.poisson(0.1, n).astype(float)
             row.update(
                 steps=np.full(n, HSN_STEPS), overlap=np.abs(rng.normal(0.2, 0.05, n)),
                 connected_final=by_step[:, -1], connected_frac=by_step.mean(axis=1),

@@ -6,28 +6,24 @@ warning); missing runs and splits are listed, never fatal.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from capcli.errors import UserError
 from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
+from capcli.store.episodes_read import concat_episode_tables, read_episode_table
 from capcli.store.runs import RunDir, find_runs
 
 log = logging.getLogger("capcli.report")
 
 STEP_COLUMN = "time/total_timesteps"
 RETURN_COLUMN = "rollout/ep_return_mean"
-LIST_COLUMNS = (
-    "connected_by_step", "quota_met_by_step", "lumber_remaining_by_step", "concrete_remaining_by_step",
-    "capabilities", "ids",
-)
 
 
 @dataclass
@@ -122,12 +118,14 @@ def _read_episode_files(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             data.files.append(path)
     if not tables:
         return pd.DataFrame(columns=["experiment", "env", "arch", "seed", "split", "team_size", "file"])
-    table = pa.concat_tables(_unify(tables), promote_options="permissive")
+    # Per-step series and team columns stay Arrow lists: parquet and the step figures read them
+    # without touching Python objects.
+    table = concat_episode_tables(tables)
     return table.to_pandas(types_mapper=lambda t: pd.ArrowDtype(t) if pa.types.is_list(t) else None)
 
 
 def _map(fn, jobs: list) -> list:
-    """Decoding JSON is the cost of a report: spread files over the cores for a large store."""
+    """Spread files over the cores for a large store (Arrow tables pickle cheaply back)."""
     workers = min(len(jobs) // 8, os.cpu_count() or 1, 4)
     if workers < 2:
         return [fn(job) for job in jobs]
@@ -139,68 +137,25 @@ def _map(fn, jobs: list) -> list:
 
 def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
     """One file -> ("ok", Arrow table) or ("error", message); runs in a worker process."""
-    from capcli.store.episodes import read_episodes
-
     run, split = job
     path = run.eval_path(split)
     try:
-        frame = read_episodes([path])
+        table = read_episode_table(path)
+        return "ok", _with_identity(table, run, split) if table.num_rows else table
     except Exception as err:  # noqa: BLE001  any failure of one file is that file's, named
         return "error", f"{type(err).__name__}: {err}"
-    if frame.empty:
-        return "ok", pa.table({})
-    frame = _arrow_lists(_with_identity(frame, run, split, path))
-    return "ok", pa.Table.from_pandas(frame, preserve_index=False)
 
 
-def _unify(tables: list[pa.Table]) -> list[pa.Table]:
-    """Columns whose list types differ between files (e.g. capabilities of 1-D and 2-D robots)
-    become JSON text in every file, so the tables concatenate."""
-    types: dict[str, set] = {}
-    for t in tables:
-        for f in t.schema:
-            types.setdefault(f.name, set()).add(f.type)
-    clash = [name for name, ts in types.items() if len(ts) > 1 and any(pa.types.is_list(x) for x in ts)]
-    if not clash:
-        return tables
-    out = []
-    for t in tables:
-        for name in clash:
-            if name in t.column_names:
-                text = pa.array([None if v is None else json.dumps(v) for v in t[name].to_pylist()], pa.string())
-                t = t.set_column(t.column_names.index(name), name, text)
-        out.append(t)
-    return out
-
-
-def _with_identity(frame: pd.DataFrame, run: RunDir, split: str, path: Path) -> pd.DataFrame:
-    """Fill identity columns the file's metadata lacks from the run folder (the layout is truth)."""
+def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
+    """Fill identity values the file's metadata lacks from the run folder (the layout is truth)."""
     fallback = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed, "split": split}
     for key, value in fallback.items():
-        if key not in frame.columns:
-            frame[key] = value
-        else:
-            frame[key] = frame[key].where(frame[key].notna(), value)
-    frame["seed"] = frame["seed"].astype(int)
-    frame["team_size"] = frame["team_size"].astype(int)
-    frame["file"] = str(path)
-    return frame
-
-
-def _arrow_lists(episodes: pd.DataFrame) -> pd.DataFrame:
-    """Per-step series and team columns as Arrow lists: converted once, then parquet and the
-    step figures read them without touching Python objects again."""
-    for col in LIST_COLUMNS:
-        if col not in episodes.columns or episodes[col].dtype != object:
-            continue
-        values = episodes[col].to_numpy(object)
-        try:
-            arr = pa.array(values, from_pandas=True)
-        except (pa.ArrowInvalid, pa.ArrowTypeError):  # ragged nesting: keep JSON text
-            episodes[col] = [None if v is None or v is np.nan else json.dumps(v) for v in values]
-            continue
-        episodes[col] = pd.Series(pd.arrays.ArrowExtensionArray(arr), index=episodes.index)
-    return episodes
+        column = table[key]
+        table = table.set_column(table.column_names.index(key), key, pc.fill_null(column, pa.scalar(value, column.type)))
+    sizes = table["team_size"]  # a file without team sizes cannot be reported: KeyError names it
+    if sizes.null_count:
+        raise ValueError(f"{sizes.null_count} episode(s) without a team_size")
+    return table.set_column(table.column_names.index("team_size"), "team_size", sizes.cast(pa.int64()))
 
 
 def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:

@@ -99,25 +99,129 @@ def read_summaries(path: str | Path) -> list[dict[str, Any]]:
         return [json.loads(data) for data in reader.messages(EPISODE_TOPIC)]
 
 
-def read_episodes(paths: Iterable[str | Path]) -> "pd.DataFrame":  # noqa: F821
-    """One row per episode of every file, plus run identity columns and ``file``."""
-    import pandas as pd
+def read_episode_table(path: str | Path) -> "pa.Table":  # noqa: F821
+    """One file's episodes as an Arrow table: a row per ``/episode`` message (list fields as Arrow
+    lists), then the run identity columns from its metadata and ``file``.
 
-    rows: list[dict[str, Any]] = []
-    for path in paths:
-        with _Reader(path) as reader:
-            meta = reader.metadata()
-            identity = {key: meta.get(key) for key in IDENTITY_COLUMNS}
-            identity["file"] = str(path)
-            for data in reader.messages(EPISODE_TOPIC):
-                row = json.loads(data)
-                row.update(identity)
-                rows.append(row)
-    if not rows:
-        return pd.DataFrame(columns=[*IDENTITY_COLUMNS, "file", "episode_index"])
-    # Column lists, not a list of dicts: pandas infers list-valued columns from dict rows slowly.
+    The messages are parsed by Arrow in one pass (several times faster than ``json.loads`` per
+    message). Arrow infers each file's types on its own; identity columns get fixed types here and
+    ``concat_episode_tables`` reconciles the rest, so files concatenate however their values fell.
+    """
+    import pyarrow as pa
+
+    with _Reader(path) as reader:
+        meta = reader.metadata()
+        messages = list(reader.messages(EPISODE_TOPIC))
+    table = _parse_messages(messages)
+    for key in IDENTITY_COLUMNS:
+        value = meta.get(key)
+        column = pa.array([value] * table.num_rows, pa.int64() if key == "seed" else pa.string())
+        if key in table.column_names:  # the metadata is the file's identity, as for every row
+            table = table.set_column(table.column_names.index(key), key, column)
+        else:
+            table = table.append_column(key, column)
+    return table.append_column("file", pa.array([str(path)] * table.num_rows, pa.string()))
+
+
+def _parse_messages(messages: list[bytes]) -> "pa.Table":  # noqa: F821
+    import pyarrow as pa
+    import pyarrow.json as pj
+
+    if not messages:
+        return pa.table({})
+    try:
+        table = pj.read_json(io.BytesIO(b"\n".join(messages)))
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):  # NaN / Infinity, ragged values, ...
+        return _table_from_rows([json.loads(data) for data in messages])
+    if table.num_rows != len(messages) or any(_inferred_from_text(f.type) for f in table.schema):
+        return _table_from_rows([json.loads(data) for data in messages])
+    return table
+
+
+def _inferred_from_text(t: "pa.DataType") -> bool:  # noqa: F821
+    """Arrow turns ISO-date-like strings into timestamps; such a file takes the exact path."""
+    import pyarrow as pa
+
+    if pa.types.is_timestamp(t):
+        return True
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        return _inferred_from_text(t.value_type)
+    if pa.types.is_struct(t):
+        return any(_inferred_from_text(t.field(i).type) for i in range(t.num_fields))
+    return False
+
+
+def _table_from_rows(rows: list[dict[str, Any]]) -> "pa.Table":  # noqa: F821
+    """The exact (slow) path: Python values per column; a column Arrow cannot type (ragged
+    nesting, mixed kinds) is kept as JSON text."""
+    import pyarrow as pa
+
     keys = list(dict.fromkeys(key for row in rows for key in row))
-    return pd.DataFrame({key: [row.get(key) for row in rows] for key in keys})
+    columns = {}
+    for key in keys:
+        values = [row.get(key) for row in rows]
+        try:
+            columns[key] = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
+            columns[key] = pa.array([None if v is None else json.dumps(v) for v in values], pa.string())
+    return pa.table(columns)
+
+
+def concat_episode_tables(tables: list["pa.Table"]) -> "pa.Table":  # noqa: F821
+    """Tables of several files as one: numeric types promoted (int + float -> float), a field of
+    nulls takes the others' type; a list field whose nesting differs between files (capabilities
+    of 1-D and 2-D robots) becomes JSON text in every file."""
+    import pyarrow as pa
+
+    types: dict[str, set] = {}
+    for t in tables:
+        for f in t.schema:
+            types.setdefault(f.name, set()).add(f.type)
+    nested = {name for name, ts in types.items() if any(pa.types.is_list(x) for x in ts)}
+    clash = {name for name in nested if len({d for d in map(_list_depth, types[name]) if d is not None}) > 1}
+    if clash:
+        tables = [_as_json_text(t, clash) for t in tables]
+    return pa.concat_tables(tables, promote_options="permissive")
+
+
+def _list_depth(t: "pa.DataType") -> int | None:  # noqa: F821
+    """How deep lists nest; None where nulls leave it open (all values null or empty lists)."""
+    import pyarrow as pa
+
+    if pa.types.is_null(t):
+        return None
+    if not pa.types.is_list(t):
+        return 0
+    inner = _list_depth(t.value_type)
+    return None if inner is None else 1 + inner
+
+
+def _as_json_text(table: "pa.Table", names: set[str]) -> "pa.Table":  # noqa: F821
+    import pyarrow as pa
+
+    for name in names & set(table.column_names):
+        if pa.types.is_string(table[name].type):  # already text (the exact path's ragged values)
+            continue
+        text = pa.array([None if v is None else json.dumps(v) for v in table[name].to_pylist()], pa.string())
+        table = table.set_column(table.column_names.index(name), name, text)
+    return table
+
+
+def read_episodes(paths: Iterable[str | Path]) -> "pd.DataFrame":  # noqa: F821
+    """One row per episode of every file, plus run identity columns and ``file``; list fields
+    as Python lists (``read_episode_table`` keeps them as Arrow lists)."""
+    import pandas as pd
+    import pyarrow as pa
+
+    tables = [t for t in map(read_episode_table, paths) if t.num_rows]
+    if not tables:
+        return pd.DataFrame(columns=[*IDENTITY_COLUMNS, "file", "episode_index"])
+    table = concat_episode_tables(tables)
+    frame = table.to_pandas(types_mapper=lambda t: pd.ArrowDtype(t) if pa.types.is_list(t) else None)
+    for name, t in zip(table.column_names, table.schema.types):
+        if pa.types.is_list(t):
+            frame[name] = pd.Series(table[name].to_pylist(), index=frame.index, dtype=object)
+    return frame
 
 
 def iter_steps(path: str | Path, episode: int) -> Iterator[dict[str, Any]]:
