@@ -209,3 +209,81 @@ def test_read_episodes_of_several_files_and_of_none(tmp_path: Path) -> None:
     assert list(df["episode_index"]) == [0, 1, 0]
     assert len(read_episodes([])) == 0 and "arch" in read_episodes([]).columns
     assert json.loads(json.dumps(df.iloc[0]["capabilities"])) == summary["capabilities"]
+
+
+def _library_messages(path: Path, topic: str) -> list[bytes]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [m.data for _, _, m in make_reader(f).iter_messages(topics=[topic], log_time_order=False)]
+
+
+def test_fast_chunk_split_gives_the_official_readers_messages(tmp_path: Path) -> None:
+    from mcap.writer import CompressionType, Writer
+
+    from capcli.store.episodes import read_summaries
+    from capcli.store.episodes_read import _Reader
+
+    path = tmp_path / "f.mcap"
+    _write(path, batches=3, per_batch=7)
+    summaries = read_summaries(path)
+    assert summaries == [json.loads(m) for m in _library_messages(path, EPISODE_TOPIC)]
+    assert [s["episode_index"] for s in summaries] == list(range(21))
+    with _Reader(path) as reader:  # /state chunks also hold /scene messages: split by channel
+        assert reader.all_messages("/state") == _library_messages(path, "/state")
+
+    # Another writer's layout: uncompressed chunks, topics interleaved in one chunk.
+    mixed = tmp_path / "mixed.mcap"
+    with open(mixed, "wb") as f:
+        w = Writer(f, chunk_size=300, compression=CompressionType.NONE)
+        w.start()
+        w.add_metadata("capcli", {"env": "hsn", "arch": "ca_mlp", "seed": "2", "split": "train"})
+        schema = w.register_schema("s", "jsonschema", b"{}")
+        episode, state = w.register_channel(EPISODE_TOPIC, "json", schema), w.register_channel("/state", "json", schema)
+        for k in range(12):
+            w.add_message(state, k, json.dumps({"step": k}).encode(), k)
+            w.add_message(episode, k, json.dumps({"episode_index": k, "team_size": 3, "return": k / 3}).encode(), k)
+        w.finish()
+    df = read_episodes([mixed])
+    assert list(df["episode_index"]) == list(range(12)) and df["return"].tolist() == [k / 3 for k in range(12)]
+    assert set(df["seed"]) == {2} and set(df["arch"]) == {"ca_mlp"}
+
+
+def test_corrupt_episode_chunk_is_named(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    path = tmp_path / "f.mcap"
+    _write(path, batches=2, per_batch=5, scenes=False)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = {c.id: c.topic for c in summary.channels.values()}
+    chunk = next(c for c in summary.chunk_indexes if {topics[i] for i in c.message_index_offsets} == {EPISODE_TOPIC})
+    data = bytearray(path.read_bytes())
+    end = chunk.chunk_start_offset + chunk.chunk_length
+    data[end - 40:end - 8] = b"\xff" * 32  # inside the compressed records
+    path.write_bytes(bytes(data))
+    with pytest.raises(EpisodeFileError) as err:
+        read_episodes([path])
+    assert str(path) in str(err.value) and "capcli store repair" in str(err.value)
+
+
+def test_arrow_decoding_keeps_values_exact_and_types_consistent(tmp_path: Path) -> None:
+    base = {"team_index": 0, "team_size": 2, "ids": [0, 1], "steps": 4}
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    # a: integer returns, 2-D capabilities, an ISO-date-like string (Arrow would read a timestamp);
+    # b: float returns, NaN (not JSON to Arrow), 1-D capabilities; c: fields of nulls only.
+    write_episode_file(a, META, [{**base, "return": 1, "capabilities": [[0.5, 0.5]] * 2, "tag": t} for t in ("2023-01-02", "2023-01-03")])
+    write_episode_file(b, {**META, "seed": 4}, [
+        {**base, "return": 0.1 + 0.2, "capabilities": [0.5, 0.5], "tag": "x"},
+        {**base, "return": float("nan"), "capabilities": [0.25, 0.5], "tag": "y"},
+    ])
+    write_episode_file(c, {**META, "seed": 5}, [{**base, "return": 2.5, "capabilities": None, "tag": None}])
+    df = read_episodes([a, b, c])
+    assert df["return"].dtype == np.float64
+    assert df["return"].iloc[:3].tolist() == [1.0, 1.0, 0.1 + 0.2] and np.isnan(df["return"].iloc[3])
+    assert df["tag"].tolist()[:4] == ["2023-01-02", "2023-01-03", "x", "y"] and df["tag"].isna().iloc[4]
+    assert df["team_size"].dtype == np.int64 and list(df["seed"]) == [3, 3, 4, 4, 5]
+    # nesting differs between files: JSON text in all of them, values intact
+    assert [json.loads(v) for v in df["capabilities"].iloc[:4]] == [[[0.5, 0.5]] * 2, [[0.5, 0.5]] * 2, [0.5, 0.5], [0.25, 0.5]]
+    assert df["capabilities"].isna().iloc[4]
+    assert read_episodes([a])["capabilities"].tolist() == [[[0.5, 0.5]] * 2] * 2  # lists when they agree

@@ -177,3 +177,21 @@ def test_cli_report_and_its_errors(built, tmp_path):
     one = runner.invoke(app, ["report", "--store", str(two), "--experiment", "beta"])
     assert one.exit_code == 0, one.output
     assert (two / "beta" / "report" / "REPORT.md").exists()
+
+
+def test_box_stats_are_matplotlibs_boxplot_stats():
+    from matplotlib.cbook import boxplot_stats
+
+    from capcli.report.figures import box_stats
+
+    rng = np.random.default_rng(3)
+    cases = [rng.normal(size=2001), np.r_[rng.normal(size=300), 40.0, -55.0], np.array([0.0, 10, 10, 10]),
+             np.array([2.5]), rng.integers(0, 3, 64).astype(float)]
+    for values in cases:
+        want = boxplot_stats(values)[0]  # whis=1.5, as Axes.boxplot
+        got = box_stats(values)
+        np.testing.assert_allclose(got, [want[k] for k in ("q1", "med", "q3", "whislo", "whishi", "mean")])
+    # known answer: the outliers stay beyond the whiskers, which stop at the furthest inlier
+    got = box_stats(np.array([1.0, 2, 3, 4, 5, 100]))
+    assert (got.q1, got.median, got.q3) == (2.25, 3.5, 4.75) and (got.whislo, got.whishi) == (1.0, 5.0)
+    assert got.mean == pytest.approx(115 / 6)

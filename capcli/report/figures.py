@@ -3,7 +3,8 @@
 - training_curves.png: team return vs env steps, mean and 95% CI over seeds per arch.
 - train_teams.png: the paper's Fig. 2 (training teams: HMT return, steps; HSN return, overlap).
 - <env>_<split>_boxes.png: box plots per arch, rows = metrics, columns = team sizes. Boxes pool
-  every episode of every seed (as the paper's); the white dot is the mean; no fliers drawn.
+  every episode of every seed (as the paper's); whiskers reach the furthest episode within 1.5
+  IQR; the white dot is the mean; no fliers drawn.
 - <env>_<split>_by_step.png: HMT % quota met / % lumber and concrete remaining by step; HSN %
   fully connected by step. Per-seed means first; line = mean over seeds, band = 95% CI.
 """
@@ -14,6 +15,7 @@ import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib
 
@@ -21,6 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 from capcli.report.spec import (  # noqa: E402
@@ -32,6 +35,7 @@ from capcli.store.atomic import atomic_write_bytes  # noqa: E402
 DPI = 100
 PANEL = (3.7, 2.8)  # inches per panel
 GRID_POINTS = 100
+BOX_WIDTH = 0.6  # in units of the gap between boxes, as the paper's
 
 
 @dataclass(frozen=True)
@@ -74,25 +78,61 @@ def _finish(fig, archs: list[str], path: Path, title: str) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+class BoxStats(NamedTuple):
+    """One box, as matplotlib's ``boxplot`` draws it: quartiles, whiskers at the furthest data
+    within 1.5 IQR of the box (never inside it), and the mean."""
+
+    q1: float
+    median: float
+    q3: float
+    whislo: float
+    whishi: float
+    mean: float
+
+
+def box_stats(values: np.ndarray) -> BoxStats:
+    q1, median, q3 = np.percentile(values, [25, 50, 75])
+    iqr = q3 - q1
+    low = values[values >= q1 - 1.5 * iqr].min()
+    high = values[values <= q3 + 1.5 * iqr].max()
+    return BoxStats(q1, median, q3, min(low, q1), max(high, q3), values.mean())
+
+
+def _segments(*ends: np.ndarray) -> np.ndarray:
+    """x (or y) of many segments as one polyline, NaN between them: one artist, not one each."""
+    return np.column_stack([*ends, np.full(len(ends[0]), np.nan)]).ravel()
+
+
 def _box_panel(ax, frame: pd.DataFrame, metric: str, archs: list[str]) -> None:
+    """Box plots drawn from their statistics, each kind of part as one artist (boxes, whiskers and
+    caps, medians, means): ``Axes.boxplot`` makes six per box, and a sweep's figures have hundreds."""
     spec = METRIC_BY_COLUMN[metric]
-    values = pd.to_numeric(frame[metric], errors="coerce").astype(float) * spec.scale
-    data, present = [], []
+    values = pd.to_numeric(frame[metric], errors="coerce").to_numpy(float) * spec.scale
+    arch_of = frame["arch"].to_numpy()
+    stats, present = [], []
     for arch in archs:
-        v = values[frame["arch"] == arch].dropna().to_numpy()
+        v = values[arch_of == arch]
+        v = v[~np.isnan(v)]
         if len(v):
-            data.append(v)
+            stats.append(box_stats(v))
             present.append(arch)
-    if not data:
+    if not stats:
         ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         ax.set_xticks([])
         return
-    box = ax.boxplot(data, patch_artist=True, showfliers=False, showmeans=True, widths=0.6,
-                     meanprops=dict(marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4),
-                     medianprops=dict(color="black"))
-    for patch, arch in zip(box["boxes"], present):
-        patch.set_facecolor(arch_colour(arch))
-    ax.set_xticks(range(1, len(present) + 1), [arch_label(a) for a in present], rotation=30, ha="right", fontsize=8)
+    s = BoxStats(*map(np.array, zip(*stats)))
+    x = np.arange(1, len(present) + 1, dtype=float)
+    half, cap = BOX_WIDTH / 2, BOX_WIDTH / 4
+    corners = [[(i - half, lo), (i + half, lo), (i + half, hi), (i - half, hi)] for i, lo, hi in zip(x, s.q1, s.q3)]
+    ax.add_collection(PolyCollection(corners, facecolors=[arch_colour(a) for a in present], edgecolors="black",
+                                     linewidths=1.0, zorder=2), autolim=True)
+    ax.plot(_segments(x, x), _segments(s.q1, s.whislo), _segments(x, x), _segments(s.q3, s.whishi),
+            _segments(x - cap, x + cap), _segments(s.whislo, s.whislo),
+            _segments(x - cap, x + cap), _segments(s.whishi, s.whishi), color="black", lw=1.0, zorder=2)
+    ax.plot(_segments(x - half, x + half), _segments(s.median, s.median), color="black", lw=1.0, zorder=2.1)
+    ax.plot(x, s.mean, ls="none", marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4, zorder=2.1)
+    ax.set_xlim(0.5, len(present) + 0.5)
+    ax.set_xticks(x, [arch_label(a) for a in present], rotation=30, ha="right", fontsize=8)
     arrow = "higher is better" if spec.higher_is_better else "lower is better"
     ax.set_ylabel(f"{spec.label}\n({arrow})", fontsize=9)
     ax.grid(axis="y", alpha=0.3)

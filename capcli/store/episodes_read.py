@@ -80,11 +80,58 @@ class _Reader:
         except _read_errors() as err:
             raise EpisodeFileError(self.path, f"{type(err).__name__}: {err}") from None
 
+    def all_messages(self, topic: str) -> list[bytes]:
+        """Every message of ``topic``, in file order, as ``messages`` gives them: each chunk's
+        records are split in one tight loop (the library builds an object per record, which was
+        most of a report's reading time). Layouts other than the writer's take ``messages``."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Chunk
+
+        ids = {c.id for c in self.summary.channels.values() if c.topic == topic}
+        indexes = self.summary.chunk_indexes
+        if not ids or not indexes or any(not c.message_index_offsets or c.compression not in ("zstd", "") for c in indexes):
+            return list(self.messages(topic))
+        out: list[bytes] = []
+        try:
+            import zstandard
+
+            for index in indexes:
+                if ids.isdisjoint(index.message_index_offsets):
+                    continue
+                self.file.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
+                chunk = Chunk.read(ReadDataStream(self.file))
+                data = zstandard.decompress(chunk.data, chunk.uncompressed_size) if chunk.compression == "zstd" else chunk.data
+                out += _chunk_messages(data, ids)
+        except _read_errors() as err:
+            raise EpisodeFileError(self.path, f"{type(err).__name__}: {err}") from None
+        return out
+
     def __enter__(self) -> "_Reader":
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.file.close()
+
+
+_RECORD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_messages(data: bytes, channels: set[int]) -> list[bytes]:
+    """The data of the message records of ``channels`` in a decompressed chunk, in order."""
+    out, pos, end = [], 0, len(data)
+    while pos < end:
+        opcode, length = _RECORD.unpack_from(data, pos)
+        start, pos = pos + _RECORD.size, pos + _RECORD.size + length
+        if pos > end:
+            raise ValueError(f"a chunk record of {length} bytes runs past the end of its chunk")
+        if opcode == _MESSAGE_OPCODE:
+            if length < _MESSAGE_HEADER.size:
+                raise ValueError(f"a message record of {length} bytes is shorter than its header")
+            if _MESSAGE_HEADER.unpack_from(data, start)[0] in channels:
+                out.append(data[start + _MESSAGE_HEADER.size:pos])
+    return out
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
@@ -96,7 +143,7 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
 def read_summaries(path: str | Path) -> list[dict[str, Any]]:
     """The ``/episode`` messages of one file, in episode order."""
     with _Reader(path) as reader:
-        return [json.loads(data) for data in reader.messages(EPISODE_TOPIC)]
+        return [json.loads(data) for data in reader.all_messages(EPISODE_TOPIC)]
 
 
 def read_episode_table(path: str | Path) -> "pa.Table":  # noqa: F821
@@ -111,7 +158,7 @@ def read_episode_table(path: str | Path) -> "pa.Table":  # noqa: F821
 
     with _Reader(path) as reader:
         meta = reader.metadata()
-        messages = list(reader.messages(EPISODE_TOPIC))
+        messages = reader.all_messages(EPISODE_TOPIC)
     table = _parse_messages(messages)
     for key in IDENTITY_COLUMNS:
         value = meta.get(key)
@@ -227,7 +274,7 @@ def read_episodes(paths: Iterable[str | Path]) -> "pd.DataFrame":  # noqa: F821
 def iter_steps(path: str | Path, episode: int) -> Iterator[dict[str, Any]]:
     """The ``/state`` messages of one episode (by ``episode_index``), arrays as numpy."""
     with _Reader(path) as reader:
-        summaries = {s["episode_index"]: s for s in map(json.loads, reader.messages(EPISODE_TOPIC))}
+        summaries = {s["episode_index"]: s for s in map(json.loads, reader.all_messages(EPISODE_TOPIC))}
         summary = summaries.get(episode)
         if summary is None:
             held = f"0..{max(summaries)}" if summaries else "none"
