@@ -112,7 +112,8 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
     # Two groups so the gradient norm is clipped per network (as separate actor and critic
     # optimisers would): large early value errors must not shrink the policy's step.
     groups = [{"params": list(actor.parameters())}, {"params": list(critic.parameters())}]
-    optimizer = torch.optim.Adam(groups, lr=a.learning_rate, eps=a.adam_eps)
+    # The fused kernel: one pass per tensor instead of ~10 ops (deterministic; same Adam, rounding aside).
+    optimizer = torch.optim.Adam(groups, lr=a.learning_rate, eps=a.adam_eps, fused=device.type in ("cpu", "cuda"))
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
     return Parts(env, resampler, actor, critic, target_critic, optimizer, generator, device)
 
@@ -121,11 +122,17 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
 
 
 @torch.no_grad()
-def advantages(parts: Parts, buf: Rollout, a: AlgoConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(values, advantages, returns), each ``(T, B, N)``: one value per robot, team reward shared."""
+def advantages(parts: Parts, buf: Rollout, a: AlgoConfig, inputs: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(values, advantages, returns), each ``(T, B, N)``: one value per robot, team reward shared.
+
+    ``inputs``: the actor inputs of ``buf.obs`` flattened to rows, if the caller has built them.
+    """
     T, B, N = buf.actions.shape
     team = buf.team()
-    values = parts.critic(buf.obs.flatten(0, 1), team).view(T, B, N)
+    if inputs is None:
+        inputs = parts.actor.inputs(buf.obs.flatten(0, 1), team)
+    values = parts.critic.forward_inputs(inputs).view(T, B, N)
     bootstrap = parts.target_critic if a.advantage == "nstep" else parts.critic
     next_values = bootstrap(buf.next_obs.flatten(0, 1), team).view(T, B, N)
     if a.advantage == "gae":
@@ -140,11 +147,15 @@ def advantages(parts: Parts, buf: Rollout, a: AlgoConfig) -> tuple[torch.Tensor,
 
 def update(parts: Parts, buf: Rollout, a: AlgoConfig) -> dict[str, float]:
     """``a.update_epochs`` passes of clipped PPO over minibatches of whole (step, env) rows."""
-    values, adv, returns = advantages(parts, buf, a)
     rows = buf.actions.shape[0] * buf.actions.shape[1]
-    flat = lambda x: x.flatten(0, 1)  # noqa: E731
-    obs, adjacency, actions, old_logprobs = flat(buf.obs), flat(buf.adjacency), flat(buf.actions), flat(buf.logprobs)
-    team, adv, returns, values = buf.team(), flat(adv), flat(returns), flat(values)
+    # Everything a minibatch reads is built once per update as contiguous (rows, ...) tensors,
+    # so a minibatch is a few index_selects: the actor inputs (shared with the critic), the
+    # adjacency as float, and the per-robot floats packed into one tensor.
+    inputs = parts.actor.inputs(buf.obs.flatten(0, 1), buf.team())
+    values, adv, returns = (x.flatten(0, 1) for x in advantages(parts, buf, a, inputs))
+    adjacency = buf.adjacency.flatten(0, 1).to(inputs.dtype)
+    actions = buf.actions.flatten(0, 1)
+    per_robot = torch.stack([buf.logprobs.flatten(0, 1), adv, returns, values], dim=-1)  # (rows, N, 4)
     groups = [group["params"] for group in parts.optimizer.param_groups]
     mb_size = math.ceil(rows / a.num_minibatches)
     totals = torch.zeros(7, device=parts.device)
@@ -152,13 +163,14 @@ def update(parts: Parts, buf: Rollout, a: AlgoConfig) -> dict[str, float]:
     for _ in range(a.update_epochs):
         order = torch.randperm(rows, generator=parts.generator, device=parts.device)
         for mb in order.split(mb_size):
-            mb_team = team.select(mb)
-            logits = parts.actor(obs[mb], mb_team, adjacency[mb])
-            logprob, entropy = categorical_logprob_entropy(logits, actions[mb])
-            mb_adv = normalise(adv[mb]) if a.norm_adv else adv[mb]
-            pg = clipped_policy_loss(logprob, old_logprobs[mb], mb_adv, a.clip_coef)
-            new_values = parts.critic(obs[mb], mb_team)
-            v_loss = value_loss(new_values, values[mb], returns[mb], a.clip_coef if a.clip_vloss else None)
+            mb_inputs = inputs.index_select(0, mb)
+            mb_old_logprobs, mb_adv, mb_returns, mb_values = per_robot.index_select(0, mb).unbind(-1)
+            logits = parts.actor.forward_inputs(mb_inputs, adjacency.index_select(0, mb))
+            logprob, entropy = categorical_logprob_entropy(logits, actions.index_select(0, mb))
+            mb_adv = normalise(mb_adv) if a.norm_adv else mb_adv
+            pg = clipped_policy_loss(logprob, mb_old_logprobs, mb_adv, a.clip_coef)
+            new_values = parts.critic.forward_inputs(mb_inputs)
+            v_loss = value_loss(new_values, mb_values, mb_returns, a.clip_coef if a.clip_vloss else None)
             ent = entropy.mean()
             loss = pg.loss - a.ent_coef * ent + a.vf_coef * v_loss
             parts.optimizer.zero_grad(set_to_none=True)

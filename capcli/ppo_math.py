@@ -117,9 +117,16 @@ def normalise(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     return (x - x.mean()) / (x.std() + eps)
 
 
+def log_softmax(logits: torch.Tensor) -> torch.Tensor:
+    """``log_softmax`` over the last dim, spelled out: torch's kernel is ~3x slower (forward and
+    backward) on a last dim of 5 actions. Equal to it up to float rounding (1 ulp)."""
+    shifted = logits - logits.detach().amax(-1, keepdim=True)
+    return shifted - shifted.exp().sum(-1, keepdim=True).log()
+
+
 def categorical_logprob_entropy(logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Log-probability of ``actions`` and entropy, per robot, from logits ``(..., A)``."""
-    log_probs = torch.log_softmax(logits, dim=-1)
+    log_probs = log_softmax(logits)
     logprob = log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
     entropy = -(log_probs.exp() * log_probs).sum(-1)
     return logprob, entropy

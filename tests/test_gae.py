@@ -77,3 +77,19 @@ def test_one_step_return_equals_td0_and_gae_lambda0():
 def test_nstep_rejects_n0():
     with pytest.raises(ValueError, match="n >= 1"):
         nstep_returns(REWARDS, NEXT_VALUES, TERMINATED, DONE, 0.5, 0)
+
+
+def test_log_softmax_matches_torch_values_and_gradients():
+    from capcli.ppo_math import log_softmax
+
+    g = torch.Generator().manual_seed(0)
+    # Large logits too: the max shift must keep exp from overflowing.
+    logits = torch.cat([torch.randn(50, 4, 5, generator=g), 1e4 * torch.randn(2, 4, 5, generator=g)])
+    ours, ref = logits.clone().requires_grad_(), logits.clone().requires_grad_()
+    out, expected = log_softmax(ours), torch.log_softmax(ref, -1)
+    assert torch.isfinite(out).all()
+    assert torch.allclose(out, expected, rtol=1e-6, atol=1e-6)
+    weights = torch.randn(out.shape, generator=g)
+    (out * weights).sum().backward()
+    (expected * weights).sum().backward()
+    assert torch.allclose(ours.grad, ref.grad, rtol=1e-5, atol=1e-6)

@@ -155,3 +155,18 @@ def test_critic_sees_everyone_and_is_tied_to_its_team_size():
     assert not torch.allclose(v[:, 0], v[:, 1])  # index one-hot tells robots apart
     with pytest.raises(ValueError, match="teams of 4"):
         critic(torch.randn(2, 5, 2), pool_team("hsn", 2, 5))
+
+
+@pytest.mark.parametrize("arch", list(ARCHS))
+def test_prebuilt_inputs_give_the_same_outputs(arch):
+    # PPO builds the actor inputs once per update and feeds them to both networks, with the
+    # adjacency as 0/1 floats: outputs must be exactly those of the plain forward calls.
+    B, N = 6, 4
+    env = make_env("hmt", B, N, seed=1)
+    obs = env.reset(env.team)
+    actor, critic = make_actor(arch, env.obs_dim, env.cap_dim), make_critic(arch, env.obs_dim, env.cap_dim, N)
+    adjacency = torch.rand(B, N, N, generator=torch.Generator().manual_seed(0)) < 0.5
+    x = actor.inputs(obs, env.team)
+    assert x.shape == (B, N, env.obs_dim + (POOL_SIZE if get_arch(arch).uses_ids else env.cap_dim))
+    assert torch.equal(actor.forward_inputs(x, adjacency.float()), actor(obs, env.team, adjacency))
+    assert torch.equal(critic.forward_inputs(x), critic(obs, env.team))

@@ -194,3 +194,47 @@ def test_ca_cc_gnn_learns_hsn(tmp_path):
     random_return, trained_return = team_return(None, "hsn"), team_return(actor, "hsn")
     # Measured (seeds 0, 1, 2): random -316, trained -172, -204, -174 after 100k steps.
     assert trained_return > random_return + 80.0, (random_return, trained_return)
+
+
+def test_update_equals_the_plain_ppo_step():
+    # ``update`` packs inputs once and index_selects minibatches; the same step written plainly
+    # (per-minibatch fancy indexing, networks called on obs and team, loop-form Adam) must agree.
+    import copy
+
+    from capcli.ppo import advantages, build_parts, update
+    from capcli.ppo_math import categorical_logprob_entropy, value_loss
+    from capcli.rollout import EpisodeStats, Rollout, collect
+
+    cfg = tiny()
+    a = cfg.algo
+    parts = build_parts(cfg, torch.device("cpu"))
+    cpu = torch.device("cpu")
+    buf = Rollout.allocate(a.num_steps, a.num_envs, 4, parts.env.obs_dim, parts.env.cap_dim, cpu)
+    collect(parts, buf, parts.env.reset(parts.resampler.team), EpisodeStats(a.num_envs, parts.env.metric_names, cpu))
+    assert a.norm_adv and not a.clip_vloss  # what the plain step below spells out
+    actor, critic = copy.deepcopy(parts.actor), copy.deepcopy(parts.critic)
+    initial = copy.deepcopy(parts.actor)
+    optimizer = torch.optim.Adam([{"params": list(actor.parameters())}, {"params": list(critic.parameters())}],
+                                 lr=a.learning_rate, eps=a.adam_eps, foreach=False)
+    generator = torch.Generator().manual_seed(0)
+    generator.set_state(parts.generator.get_state())
+    values, adv, returns = (x.flatten(0, 1) for x in advantages(parts, buf, a))
+    obs, adjacency, actions, old = (x.flatten(0, 1) for x in (buf.obs, buf.adjacency, buf.actions, buf.logprobs))
+    team, rows = buf.team(), a.num_envs * a.num_steps
+    for _ in range(a.update_epochs):
+        for mb in torch.randperm(rows, generator=generator).split(rows // a.num_minibatches):
+            logprob, entropy = categorical_logprob_entropy(actor(obs[mb], team.select(mb), adjacency[mb]), actions[mb])
+            pg = clipped_policy_loss(logprob, old[mb], (adv[mb] - adv[mb].mean()) / (adv[mb].std() + 1e-8), a.clip_coef)
+            v_loss = value_loss(critic(obs[mb], team.select(mb)), values[mb], returns[mb], None)
+            loss = pg.loss - a.ent_coef * entropy.mean() + a.vf_coef * v_loss
+            optimizer.zero_grad()
+            loss.backward()
+            for group in optimizer.param_groups:
+                torch.nn.utils.clip_grad_norm_(group["params"], a.max_grad_norm)
+            optimizer.step()
+    update(parts, buf, a)
+    assert not all(torch.equal(p, q) for p, q in zip(parts.actor.parameters(), initial.parameters()))
+    for ours, plain in [(parts.actor, actor), (parts.critic, critic)]:
+        for (name, p), q in zip(ours.named_parameters(), plain.parameters()):
+            assert torch.allclose(p, q, rtol=1e-4, atol=1e-6), name
+    assert torch.equal(generator.get_state(), parts.generator.get_state())

@@ -40,28 +40,37 @@ class TrainBenchRow:
     update_sps: float
     bound_sps: float
     of_bound: float
+    end_to_end_cpu_sps: float
+    """Steps per process CPU second (all threads): on a shared machine, less disturbed by waiting."""
 
 
 def compute_bound_seconds(parts: Parts, buf: Rollout, a: AlgoConfig) -> float:
-    """Seconds for the networks' own work on one rollout's shapes (data from a real rollout)."""
+    """Seconds for the networks' own work on one rollout's shapes (data from a real rollout).
+
+    The same calls ``ppo.train`` makes, minus everything else: T actor forwards (inference
+    mode, as in the rollout), the two critic passes, then epochs x minibatches of forward +
+    backward + Adam step on contiguous slices of inputs built once (no shuffling, no gradient
+    clipping, no advantages, no logging).
+    """
     T, B, N = buf.actions.shape
     rows = T * B
     start = time.perf_counter()
-    with torch.no_grad():
+    with torch.inference_mode():
         for t in range(T):
             parts.actor(buf.obs[t], Team(buf.capabilities[t], buf.ids[t]), buf.adjacency[t])
         team = buf.team()
         parts.critic(buf.obs.flatten(0, 1), team)
         parts.critic(buf.next_obs.flatten(0, 1), team)
-    obs, adjacency, actions = buf.obs.flatten(0, 1), buf.adjacency.flatten(0, 1), buf.actions.flatten(0, 1)
-    old_logprob, target = buf.logprobs.flatten(0, 1), torch.zeros(rows, N, device=obs.device)
+    inputs = parts.actor.inputs(buf.obs.flatten(0, 1), team)
+    adjacency, actions = buf.adjacency.flatten(0, 1).to(inputs.dtype), buf.actions.flatten(0, 1)
+    old_logprob, target = buf.logprobs.flatten(0, 1), torch.zeros(rows, N, device=inputs.device)
     mb = math.ceil(rows / a.num_minibatches)
     for _ in range(a.update_epochs):
         for lo in range(0, rows, mb):
             s = slice(lo, lo + mb)
-            mb_team = team.select(s)
-            logprob, entropy = categorical_logprob_entropy(parts.actor(obs[s], mb_team, adjacency[s]), actions[s])
-            v = parts.critic(obs[s], mb_team)
+            logits = parts.actor.forward_inputs(inputs[s], adjacency[s])
+            logprob, entropy = categorical_logprob_entropy(logits, actions[s])
+            v = parts.critic.forward_inputs(inputs[s])
             loss = clipped_policy_loss(logprob, old_logprob[s], target[s] + 1.0, a.clip_coef).loss
             loss = loss - a.ent_coef * entropy.mean() + a.vf_coef * value_loss(v, target[s], target[s], None)
             parts.optimizer.zero_grad(set_to_none=True)
@@ -83,14 +92,15 @@ def bench_one(env: str, arch: str, updates: int) -> TrainBenchRow:
     update(parts, buf, a)
     # Fastest of ``updates`` repeats per phase: on a shared machine the minimum is the reading
     # least disturbed by other processes; bound and training alternate so both see the same load.
-    rollout_s = update_s = bound_s = math.inf
+    rollout_s = update_s = bound_s = rollout_cpu = update_cpu = math.inf
     for _ in range(updates):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obs = collect(parts, buf, obs, stats)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         update(parts, buf, a)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         rollout_s, update_s = min(rollout_s, t1 - t0), min(update_s, t2 - t1)
+        rollout_cpu, update_cpu = min(rollout_cpu, c1 - c0), min(update_cpu, c2 - c1)
         bound_s = min(bound_s, compute_bound_seconds(parts, buf, a))
     steps = a.num_envs * a.num_steps
     total = rollout_s + update_s
@@ -98,7 +108,7 @@ def bench_one(env: str, arch: str, updates: int) -> TrainBenchRow:
         env, arch, a.num_envs, a.num_steps, cfg.env.team_size, torch.get_num_threads(),
         end_to_end_sps=steps / total, rollout_share=rollout_s / total, update_share=update_s / total,
         rollout_sps=steps / rollout_s, update_sps=steps / update_s, bound_sps=steps / bound_s,
-        of_bound=(steps / total) / (steps / bound_s),
+        of_bound=(steps / total) / (steps / bound_s), end_to_end_cpu_sps=steps / (rollout_cpu + update_cpu),
     )
 
 
@@ -109,7 +119,7 @@ def run_train_bench(json_lines: bool, updates: int) -> list[TrainBenchRow]:
     rows = []
     if not json_lines:
         print(f"{'env':4} {'arch':10} {'B x T':>8} {'thr':>3} {'e2e sps':>9} {'rollout':>8} {'update':>7} "
-              f"{'bound sps':>10} {'of bound':>8}")
+              f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
     threads = torch.get_num_threads()
     for n_threads, env, arch in [(n, e, a) for n in sorted({1, threads}) for e in ("hsn", "hmt") for a in ARCHS]:
         torch.set_num_threads(n_threads)
@@ -123,5 +133,5 @@ def run_train_bench(json_lines: bool, updates: int) -> list[TrainBenchRow]:
         else:
             print(f"{row.env:4} {row.arch:10} {f'{row.num_envs}x{row.num_steps}':>8} {row.threads:>3} "
                   f"{row.end_to_end_sps:9.0f} {row.rollout_share:8.0%} {row.update_share:7.0%} "
-                  f"{row.bound_sps:10.0f} {row.of_bound:8.0%}", flush=True)
+                  f"{row.bound_sps:10.0f} {row.of_bound:8.0%} {row.end_to_end_cpu_sps:8.0f}", flush=True)
     return rows

@@ -27,10 +27,13 @@ class CentralCritic(nn.Module):
         nn.init.orthogonal_(self.index, 2**0.5)
         self.rest = nn.Sequential(nn.ReLU(), layer(hidden, hidden), nn.ReLU(), layer(hidden, 1, std=1.0))
 
-    def forward(self, obs: torch.Tensor, team: Team) -> torch.Tensor:
-        """``obs`` (B, N, obs_dim) -> values (B, N)."""
-        if obs.shape[1] != self.team_size:
-            raise ValueError(f"the centralised critic was built for teams of {self.team_size}, got {obs.shape[1]} robots")
-        x = actor_inputs(self.extra, obs, team, self.cap_dim)
+    def forward_inputs(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` (B, N, obs_dim + E): the actor inputs (``actor.inputs``) -> values (B, N)."""
+        if x.shape[1] != self.team_size:
+            raise ValueError(f"the centralised critic was built for teams of {self.team_size}, got {x.shape[1]} robots")
         joint = self.joint(x.flatten(1))  # (B, H)
         return self.rest(joint.unsqueeze(1) + self.index).squeeze(-1)
+
+    def forward(self, obs: torch.Tensor, team: Team) -> torch.Tensor:
+        """``obs`` (B, N, obs_dim) -> values (B, N)."""
+        return self.forward_inputs(actor_inputs(self.extra, obs, team, self.cap_dim))

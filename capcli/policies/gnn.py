@@ -15,27 +15,34 @@ import torch
 from torch import nn
 
 from capcli.envs.api import NUM_ACTIONS, Team
-from capcli.policies.features import Extra, extra_dim, extra_features
+from capcli.policies.features import Extra, actor_inputs, extra_dim
 from capcli.policies.mlp import layer
 
 
 class GNNActor(nn.Module):
     def __init__(self, obs_dim: int, cap_dim: int, extra: Extra, extra_in_encoder: bool, hidden: int = 64):
         super().__init__()
-        self.extra, self.cap_dim, self.extra_in_encoder = extra, cap_dim, extra_in_encoder
+        self.extra, self.obs_dim, self.cap_dim, self.extra_in_encoder = extra, obs_dim, cap_dim, extra_in_encoder
         e_dim = extra_dim(extra, cap_dim)
         self.encoder = nn.Sequential(layer(obs_dim + (e_dim if extra_in_encoder else 0), hidden), nn.ReLU())
         self.phi = nn.Sequential(layer(hidden, hidden), nn.ReLU(), layer(hidden, hidden))
         head_in = 2 * hidden + (0 if extra_in_encoder else e_dim)
         self.head = nn.Sequential(layer(head_in, hidden), nn.ReLU(), layer(hidden, NUM_ACTIONS, std=0.01))
 
-    def forward(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor) -> torch.Tensor:
-        """``obs`` (B, N, obs_dim), ``adjacency`` (B, N, N) bool without self loops -> logits (B, N, 5)."""
-        extra = extra_features(self.extra, team, self.cap_dim).to(obs.dtype)
-        enc_in = torch.cat([obs, extra], dim=-1) if self.extra_in_encoder else obs
-        e = self.encoder(enc_in)
+    def inputs(self, obs: torch.Tensor, team: Team) -> torch.Tensor:
+        """``(B, N, obs_dim + E)``: own observation then id or capability (what ``forward_inputs`` takes)."""
+        return actor_inputs(self.extra, obs, team, self.cap_dim)
+
+    def forward_inputs(self, x: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
+        """``x`` from ``inputs``, ``adjacency`` (B, N, N) bool or 0/1 float without self loops -> logits (B, N, 5)."""
+        # The slice is a strided view: the matmul reads it in place, no copy.
+        e = self.encoder(x if self.extra_in_encoder else x[..., : self.obs_dim])
         messages = self.phi(e)
         # Self term added explicitly: the env's adjacency has no self loops.
         h = torch.relu(torch.bmm(adjacency.to(messages.dtype), messages) + messages)
-        head_in = [e, h] if self.extra_in_encoder else [e, h, extra]
+        head_in = [e, h] if self.extra_in_encoder else [e, h, x[..., self.obs_dim :]]
         return self.head(torch.cat(head_in, dim=-1))
+
+    def forward(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor) -> torch.Tensor:
+        """``obs`` (B, N, obs_dim), ``adjacency`` (B, N, N) bool without self loops -> logits (B, N, 5)."""
+        return self.forward_inputs(self.inputs(obs, team), adjacency)

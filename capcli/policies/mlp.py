@@ -28,6 +28,13 @@ class MLPActor(nn.Module):
             body += [layer(d_in, d_out), nn.ReLU()]
         self.net = nn.Sequential(*body, layer(hidden, NUM_ACTIONS, std=0.01))
 
+    def inputs(self, obs: torch.Tensor, team: Team) -> torch.Tensor:
+        """``(B, N, obs_dim + E)``: what ``forward_inputs`` takes (built once per PPO update, not per minibatch)."""
+        return actor_inputs(self.extra, obs, team, self.cap_dim)
+
+    def forward_inputs(self, x: torch.Tensor, adjacency: torch.Tensor | None = None) -> torch.Tensor:
+        return self.net(x)
+
     def forward(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor | None = None) -> torch.Tensor:
         """``obs`` (B, N, obs_dim) -> logits (B, N, 5). ``adjacency`` is ignored (no communication)."""
-        return self.net(actor_inputs(self.extra, obs, team, self.cap_dim))
+        return self.net(self.inputs(obs, team))
