@@ -71,7 +71,7 @@ def describe_config_error(err: BaseException) -> str:
             if not line or "$VALUE" in line or line.startswith("invalid literal") or line.startswith(("full_key", "object_type", "reference_type", "Config search path", "provider=")):
                 continue
             if line.startswith("To append to your config use"):
-                line = "there is no such key in capcli's schema."
+                line = "there is no such key."
             if line not in parts:
                 parts.append(line)
         seen = seen.__cause__ or seen.__context__

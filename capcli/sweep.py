@@ -167,7 +167,7 @@ def _validate(overrides: Sequence[str]) -> list[TrainConfig]:
     from hydra.errors import HydraException
 
     try:
-        parsed = OverridesParser.create().parse_overrides([o for o in overrides if not o.startswith("hydra")])
+        parsed = OverridesParser.create().parse_overrides(list(overrides))
     except HydraException as err:
         raise UserError(describe_config_error(err)) from None
     grid: list[list[str]] = [[]]
@@ -212,6 +212,8 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         argv.insert(0, "--multirun")
     code = _call_hydra(argv)
     outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))]
+    if code and not outcomes:
+        raise UserError("Hydra could not launch the jobs (its message is above); no run was started")
     missing = len(jobs) - len(outcomes)
     print_sweep_table(outcomes, missing=missing)
     failed = [o for o in outcomes if o.get("status") in ("failed", "locked")]

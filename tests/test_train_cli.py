@@ -106,7 +106,7 @@ def test_failing_seed_among_good_ones(store):
     "override, needle",
     [("env=nope", "env"), ("arch=transformer", "arch"), ("experiment=huge", "experiment"),
      ("algo.lerning_rate=1e-3", "lerning_rate"), ("seed=abc", "abc"), ("algo.total_steps=many", "many"),
-     ("env=", "env")],
+     ("env=", "env"), ("hydra/launcher=nope", "hydra/launcher")],
 )
 def test_bad_overrides_give_one_message_and_no_traceback(store, override, needle):
     result = runner.invoke(app, ["train", f"store.root={store}", override])
