@@ -196,8 +196,12 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     from capcli.progress import print_sweep_table
 
     overrides = list(overrides)
+    if cfg_only is not None and cfg_only not in ("job", "hydra", "all"):
+        raise UserError(f"--cfg must be job, hydra or all, got {cfg_only!r}")
     if cfg_only:
-        argv = overrides + ["--cfg", cfg_only]
+        # the job's own config resolves alone (e.g. experiment=paper's per-env budget); Hydra's
+        # node refers to keys outside itself, so it is shown as written
+        argv = overrides + ["--cfg", cfg_only] + (["--resolve"] if cfg_only == "job" else [])
         return _call_hydra(argv)
     jobs = _validate(overrides)
     multirun = multirun or _is_sweep(overrides)

@@ -118,6 +118,14 @@ def test_bad_overrides_give_one_message_and_no_traceback(store, override, needle
     assert not find_runs(store)
 
 
+def test_cfg_prints_the_resolved_job_config():
+    result = runner.invoke(app, ["train", "--cfg", "job", "experiment=paper", "env=hmt"])
+    assert result.exit_code == 0, result.output
+    assert "total_steps: 40000000" in result.output and "advantage: nstep" in result.output
+    bad = runner.invoke(app, ["train", "--cfg", "everything"])
+    assert bad.exit_code == 2 and "job, hydra or all" in bad.output
+
+
 def test_store_that_is_a_file_or_unwritable(tmp_path):
     file_store = tmp_path / "afile"
     file_store.write_text("x")
