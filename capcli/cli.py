@@ -81,7 +81,7 @@ def train(
     cfg: Optional[str] = typer.Option(None, "--cfg", help="Print the composed config (job, hydra or all) and exit."),
 ) -> None:
     """Train a sweep of env x architecture x seed into the result store (skips done runs, resumes partial ones)."""
-    from capcli.sweep import train_command
+    from capcli.orchestration.sweep import train_command
 
     code = train_command(overrides or [], multirun=multirun, force=force, cfg_only=cfg)
     if code:
@@ -105,11 +105,13 @@ def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the r
 def bench_env(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
     seconds: float = typer.Option(1.0, help="Approximate time per measurement."),
+    batch_sizes: Optional[str] = typer.Option(None, "--batch-sizes", help="Batch sizes, e.g. 1,64 (default 1,64,1024,8192)."),
 ) -> None:
     """Env steps per second with random actions, per env and batch size."""
-    from capcli.bench.env import run_env_bench
+    from capcli.bench.env import BATCH_SIZES, run_env_bench
 
-    run_env_bench(json_lines=json_lines, seconds=seconds)
+    sizes = _csv_ints(batch_sizes, "--batch-sizes")
+    run_env_bench(json_lines=json_lines, seconds=seconds, batch_sizes=tuple(sizes) if sizes else BATCH_SIZES)
 
 
 @bench_app.command("train")
@@ -117,11 +119,12 @@ def bench_env(
 def bench_train(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
     updates: int = typer.Option(3, help="PPO updates measured per architecture."),
+    overrides: Optional[list[str]] = typer.Argument(None, help="Hydra overrides of the benchmarked config, e.g. algo.num_envs=256"),
 ) -> None:
     """Training throughput per env and architecture: end to end, rollout, update, compute bound."""
     from capcli.bench.train import run_train_bench
 
-    run_train_bench(json_lines=json_lines, updates=updates)
+    run_train_bench(json_lines=json_lines, updates=updates, overrides=overrides or [])
 
 
 # --- evaluate / replay / store -----------------------------------------------------------
@@ -144,7 +147,7 @@ def evaluate(
     force: bool = typer.Option(False, "--force", help="Overwrite existing episode files."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
-    from capcli.evaluate import EvalOptions, evaluate_store
+    from capcli.evaluation import EvalOptions, evaluate_store
 
     options = EvalOptions(
         split=split, store=store, experiment=experiment, env=env, arch=arch,

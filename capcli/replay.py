@@ -21,14 +21,16 @@ DPI = {".png": 110, ".gif": 72}
 
 
 def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
-    from capcli.store.episodes import iter_steps, publish, read_metadata, read_summaries
+    from capcli.store.atomic import publish
+    from capcli.store.episodes import iter_steps, read_metadata, read_summaries
+    from capcli.store.runs import RunDir
 
-    run_dir, out = Path(run_dir), Path(out)
+    run, out = RunDir(Path(run_dir)), Path(out)
     if out.suffix.lower() not in FORMATS:
         raise UserError(f"--out must end in .png (final frame and trails) or .gif (animation), got {out.name!r}")
-    path = run_dir / "eval" / f"{split}.mcap"
+    path = run.eval_path(split)
     if not path.is_file():
-        held = sorted(p.stem for p in (run_dir / "eval").glob("*.mcap")) if (run_dir / "eval").is_dir() else []
+        held = sorted(p.stem for p in run.eval_dir.glob("*.mcap")) if run.eval_dir.is_dir() else []
         hint = f"this run has: {', '.join(held)}" if held else f"run `capcli evaluate --split {split}` first"
         raise UserError(f"{path} does not exist; {hint}")
     meta = read_metadata(path)
@@ -43,7 +45,7 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
         loads=np.stack([s["loads"] for s in steps]),
         capabilities=np.asarray(summary["capabilities"], dtype=np.float64),
     )
-    title = _title(meta, summary, run_dir)
+    title = _title(meta, summary)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=out.suffix, dir=out.parent)
     os.close(fd)
@@ -66,7 +68,7 @@ class Frames:
         return self.positions.shape[0] - 1
 
 
-def _title(meta: dict[str, Any], summary: dict[str, Any], run_dir: Path) -> str:
+def _title(meta: dict[str, Any], summary: dict[str, Any]) -> str:
     who = f"{meta.get('env', '?')} / {meta.get('arch', '?')} / seed {meta.get('seed', '?')}"
     head = f"{who} - {summary.get('split', meta.get('split'))} episode {summary['episode_index']}"
     facts = [f"team {summary['team_index']} of {summary['team_size']} robots", f"return {summary['return']:.2f}",
@@ -86,7 +88,7 @@ def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
 
-    from capcli.store.episodes_scene import ZONE_COLOURS, robot_colour, world_for
+    from capcli.store.episodes.scene import ZONE_COLOURS, robot_colour, world_for
 
     world = world_for(env, world)
     x0, x1, y0, y1 = world["arena"]

@@ -222,7 +222,7 @@ def test_fast_chunk_split_gives_the_official_readers_messages(tmp_path: Path) ->
     from mcap.writer import CompressionType, Writer
 
     from capcli.store.episodes import read_summaries
-    from capcli.store.episodes_read import _Reader
+    from capcli.store.episodes.read import _Reader
 
     path = tmp_path / "f.mcap"
     _write(path, batches=3, per_batch=7)

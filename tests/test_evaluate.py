@@ -18,10 +18,10 @@ from typer.testing import CliRunner
 
 from capcli.cli import app
 from capcli.errors import UserError
-from capcli.evaluate import EvalOptions, env_seed, evaluate_store
-from capcli.schema import AlgoConfig, ArchConfig, EnvConfig, ExperimentConfig, TrainConfig
+from capcli.evaluation import EvalOptions, env_seed, evaluate_store
+from capcli.orchestration.schema import AlgoConfig, ArchConfig, EnvConfig, ExperimentConfig, TrainConfig
 from capcli.store.episodes import iter_steps, read_episodes, read_metadata, read_summaries
-from capcli.store.runs import RunDir, run_path, write_config
+from capcli.store.runs import RunDir, write_config
 
 runner = CliRunner()
 RUNS = (("hsn", "ca_gnn"), ("hsn", "id_mlp"), ("hmt", "ca_cc_gnn"))
@@ -34,8 +34,8 @@ def _train(root: Path, env: str, arch: str, seed: int = 0) -> RunDir:
     cfg = TrainConfig(env=EnvConfig(name=env), arch=ArchConfig(name=arch, hidden=16),
                       algo=AlgoConfig(total_steps=128, num_envs=4, num_steps=32, checkpoint_every=10**9),
                       experiment=ExperimentConfig(name="t"), seed=seed)
-    path = run_path(root, "t", env, arch, seed)
-    result = ppo.train(cfg, path)
+    path = RunDir.of(root, "t", env, arch, seed).path
+    result = ppo.train(cfg, RunDir(path))
     write_config(path, cfg)
     run = RunDir(path)
     run.write_status("done", steps=result.steps)
@@ -47,7 +47,7 @@ def trained(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("trained")
     for env, arch in RUNS:
         _train(root, env, arch)
-    partial = RunDir(run_path(root, "t", "hsn", "ca_mlp", 0))
+    partial = RunDir.of(root, "t", "hsn", "ca_mlp", 0)
     partial.path.mkdir(parents=True)
     partial.write_status("running", steps=0)  # no lock held: reads as interrupted
     return root
@@ -69,7 +69,7 @@ def _manual_rollout(run: RunDir, split: str, size: int, teams: int, episodes: in
     """The episodes of one size, stepped by hand: an independent check of the rollout code."""
     from capcli.envs import make_env
     from capcli.envs.teams import sample_split
-    from capcli.ppo import act, load_actor
+    from capcli.policies import act, load_actor
 
     actor, _ = load_actor(run.final_checkpoint)
     team = sample_split(run.env, split, size, teams, 2023).repeat_interleave(episodes)
@@ -94,7 +94,7 @@ def _manual_rollout(run: RunDir, split: str, size: int, teams: int, episodes: in
 
 def test_metrics_in_the_file_equal_an_independent_rollout(store: Path) -> None:
     assert _eval(store, env="hsn", arch="ca_gnn") == 0
-    run = RunDir(run_path(store, "t", "hsn", "ca_gnn", 0))
+    run = RunDir.of(store, "t", "hsn", "ca_gnn", 0)
     df = read_episodes([run.eval_path("new-teams")])
     assert len(df) == 3 * 3 * 2 and list(df["team_size"].unique()) == [3, 4, 5]
     assert list(df["episode_index"]) == list(range(18))
@@ -123,7 +123,7 @@ def test_hmt_summaries_and_official_reader_counts(store: Path) -> None:
     from mcap.reader import make_reader
 
     assert _eval(store, env="hmt", scene="first") == 0
-    path = RunDir(run_path(store, "t", "hmt", "ca_cc_gnn", 0)).eval_path("new-teams")
+    path = RunDir.of(store, "t", "hmt", "ca_cc_gnn", 0).eval_path("new-teams")
     summaries = read_summaries(path)
     for s in summaries:
         n = s["team_size"]
@@ -146,8 +146,8 @@ def test_hmt_summaries_and_official_reader_counts(store: Path) -> None:
 
 def test_same_teams_and_starts_for_two_architectures_and_greedy_is_deterministic(store: Path) -> None:
     assert _eval(store, env="hsn") == 0
-    a = RunDir(run_path(store, "t", "hsn", "ca_gnn", 0)).eval_path("new-teams")
-    b = RunDir(run_path(store, "t", "hsn", "id_mlp", 0)).eval_path("new-teams")
+    a = RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("new-teams")
+    b = RunDir.of(store, "t", "hsn", "id_mlp", 0).eval_path("new-teams")
     assert read_metadata(a)["teams"] == read_metadata(b)["teams"]
     da, db = read_episodes([a]), read_episodes([b])
     assert da["capabilities"].tolist() == db["capabilities"].tolist() and da["ids"].tolist() == db["ids"].tolist()
@@ -175,9 +175,9 @@ def test_id_runs_skipped_on_new_robots_and_partial_runs_noted(store: Path, capsy
     skips = [line for line in err.splitlines() if "skip" in line]
     assert len([s for s in skips if "id_mlp" in s]) == 1 and "training pool" in err
     assert any("ca_mlp" in s and "not finished" in s for s in skips)
-    assert RunDir(run_path(store, "t", "hsn", "ca_gnn", 0)).eval_path("new-robots").exists()
-    assert not RunDir(run_path(store, "t", "hsn", "id_mlp", 0)).eval_path("new-robots").exists()
-    ids = read_episodes([RunDir(run_path(store, "t", "hsn", "ca_gnn", 0)).eval_path("new-robots")])["ids"]
+    assert RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("new-robots").exists()
+    assert not RunDir.of(store, "t", "hsn", "id_mlp", 0).eval_path("new-robots").exists()
+    ids = read_episodes([RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("new-robots")])["ids"]
     assert all(i == -1 for team in ids for i in team)
     # only ID runs left to evaluate: a note each, not an error
     assert _eval(store, split="new-robots", arch="id_mlp") == 0
@@ -185,7 +185,7 @@ def test_id_runs_skipped_on_new_robots_and_partial_runs_noted(store: Path, capsy
 
 def test_large_teams_run_id_architectures(store: Path) -> None:
     assert _eval(store, split="large-teams", env="hsn", arch="id_mlp", teams=1, episodes=1) == 0
-    df = read_episodes([RunDir(run_path(store, "t", "hsn", "id_mlp", 0)).eval_path("large-teams")])
+    df = read_episodes([RunDir.of(store, "t", "hsn", "id_mlp", 0).eval_path("large-teams")])
     assert sorted(df["team_size"]) == [8, 10, 15]
 
 
@@ -193,7 +193,7 @@ def test_existing_file_kept_unless_force_and_cli_errors(store: Path) -> None:
     args = ["evaluate", "--split", "train", "--store", str(store), "--env", "hsn", "--arch", "ca_gnn", "--teams", "2", "--episodes", "1"]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
-    path = RunDir(run_path(store, "t", "hsn", "ca_gnn", 0)).eval_path("train")
+    path = RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("train")
     assert "written" in first.output and path.is_file()
     stamp = path.stat().st_mtime_ns
     second = runner.invoke(app, args)
@@ -219,15 +219,15 @@ def test_existing_file_kept_unless_force_and_cli_errors(store: Path) -> None:
 
 
 def test_a_broken_run_fails_alone_with_exit_code_1(store: Path, capsys) -> None:
-    RunDir(run_path(store, "t", "hsn", "id_mlp", 0)).final_checkpoint.write_bytes(b"not a checkpoint")
+    RunDir.of(store, "t", "hsn", "id_mlp", 0).final_checkpoint.write_bytes(b"not a checkpoint")
     assert _eval(store, env="hsn") == 1
     assert "FAILED t/hsn/id_mlp/seed_0" in capsys.readouterr().err
-    assert RunDir(run_path(store, "t", "hsn", "ca_gnn", 0)).eval_path("new-teams").exists()
-    assert not RunDir(run_path(store, "t", "hsn", "id_mlp", 0)).eval_path("new-teams").exists()
+    assert RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("new-teams").exists()
+    assert not RunDir.of(store, "t", "hsn", "id_mlp", 0).eval_path("new-teams").exists()
 
 
 def test_killed_evaluation_leaves_no_final_file(store: Path) -> None:
-    run = RunDir(run_path(store, "t", "hmt", "ca_cc_gnn", 0))
+    run = RunDir.of(store, "t", "hmt", "ca_cc_gnn", 0)
     cmd = [sys.executable, "-m", "capcli", "evaluate", "--split", "new-teams", "--store", str(store), "--env", "hmt",
            "--teams", "60", "--episodes", "10", "--scene", "all"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
@@ -251,7 +251,7 @@ def test_killed_evaluation_leaves_no_final_file(store: Path) -> None:
 
 def test_truncated_file_reported_by_name_and_repaired_via_cli(store: Path) -> None:
     assert _eval(store, env="hsn", arch="ca_gnn") == 0
-    path = RunDir(run_path(store, "t", "hsn", "ca_gnn", 0)).eval_path("new-teams")
+    path = RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("new-teams")
     path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.8)])
     with pytest.raises(UserError) as err:
         read_episodes([path])

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from capcli.ppo_math import gae, nstep_returns
+from capcli.ppo.functional import gae, nstep_returns
 
 # One env, T = 5: step 1 terminates, step 3 is cut by the time limit (truncated).
 REWARDS = torch.tensor([[1.0], [2.0], [3.0], [4.0], [5.0]])
@@ -80,7 +80,7 @@ def test_nstep_rejects_n0():
 
 
 def test_log_softmax_matches_torch_values_and_gradients():
-    from capcli.ppo_math import log_softmax
+    from capcli.ppo.functional import log_softmax
 
     g = torch.Generator().manual_seed(0)
     # Large logits too: the max shift must keep exp from overflowing.

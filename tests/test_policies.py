@@ -7,7 +7,7 @@ from capcli.envs import make_env
 from capcli.envs.api import POOL_SIZE, Team
 from capcli.envs.teams import pool
 from capcli.policies import ARCHS, get_arch, make_actor, make_critic
-from capcli.ppo_math import categorical_logprob_entropy, clipped_policy_loss, value_loss
+from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, value_loss
 
 torch.set_num_threads(1)
 GRAPH_ARCHS = [name for name, spec in ARCHS.items() if spec.graph]

@@ -10,9 +10,11 @@ import torch
 
 from capcli.envs import make_env
 from capcli.envs.teams import training_teams
-from capcli.ppo import act, load_actor, train
-from capcli.ppo_math import clipped_policy_loss
-from capcli.schema import AlgoConfig, TrainConfig
+from capcli.orchestration.schema import AlgoConfig, TrainConfig
+from capcli.policies import act, load_actor
+from capcli.ppo import train
+from capcli.ppo.functional import clipped_policy_loss
+from capcli.store.runs import RunDir
 
 torch.set_num_threads(1)
 
@@ -56,7 +58,7 @@ def test_clip_objective_by_hand():
 def test_checkpoints_logs_and_act(tmp_path, env, arch, advantage):
     cfg = tiny(env, arch, advantage=advantage, target_update_every=2)
     seen = []
-    result = train(cfg, tmp_path, on_progress=seen.append)
+    result = train(cfg, RunDir(tmp_path), on_progress=seen.append)
     assert (result.steps, result.updates, result.resumed) == (6 * 128, 6, False)
     assert [p["updates"] for p in seen] == [1, 2, 3, 4, 5, 6]
     assert seen[-1]["steps"] == seen[-1]["total_steps"] == 768
@@ -89,9 +91,9 @@ def test_checkpoints_logs_and_act(tmp_path, env, arch, advantage):
 
 def test_same_seed_same_weights_other_seed_other_weights(tmp_path):
     cfg = tiny(total_steps=2 * 128)
-    train(cfg, tmp_path / "a")
-    train(cfg, tmp_path / "b")
-    train(dataclasses.replace(cfg, seed=4), tmp_path / "c")
+    train(cfg, RunDir(tmp_path / "a"))
+    train(cfg, RunDir(tmp_path / "b"))
+    train(dataclasses.replace(cfg, seed=4), RunDir(tmp_path / "c"))
     a, b, c = (load(tmp_path / k / "checkpoints" / "final.pt")["actor"] for k in "abc")
     assert same_state(a, b)
     assert not same_state(a, c)
@@ -107,17 +109,17 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, env, advantage):
     per_update = 8 * 20
     cfg = tiny(env, advantage=advantage, target_update_every=3, num_steps=20, total_steps=6 * per_update,
                checkpoint_every=2 * per_update)
-    train(cfg, tmp_path / "straight")
+    train(cfg, RunDir(tmp_path / "straight"))
 
     def stop_at_5(progress):
         if progress["updates"] == 5:  # after the checkpoint at update 4: updates 5 are lost
             raise Interrupt
 
     with pytest.raises(Interrupt):
-        train(cfg, tmp_path / "broken", on_progress=stop_at_5)
+        train(cfg, RunDir(tmp_path / "broken"), on_progress=stop_at_5)
     assert not (tmp_path / "broken" / "checkpoints" / "final.pt").exists()
     assert load(tmp_path / "broken" / "checkpoints" / "latest.pt")["counters"]["updates"] == 4
-    result = train(cfg, tmp_path / "broken")
+    result = train(cfg, RunDir(tmp_path / "broken"))
     assert result.resumed and result.updates == 6
     straight = load(tmp_path / "straight" / "checkpoints" / "final.pt")
     resumed = load(tmp_path / "broken" / "checkpoints" / "final.pt")
@@ -132,37 +134,37 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, env, advantage):
 
 def test_finished_run_resumes_to_a_larger_budget(tmp_path):
     cfg = tiny(total_steps=2 * 128)
-    train(cfg, tmp_path)
-    again = train(cfg, tmp_path)
+    train(cfg, RunDir(tmp_path))
+    again = train(cfg, RunDir(tmp_path))
     assert again.resumed and again.updates == 2
-    longer = train(dataclasses.replace(cfg, algo=dataclasses.replace(cfg.algo, total_steps=3 * 128)), tmp_path)
+    longer = train(dataclasses.replace(cfg, algo=dataclasses.replace(cfg.algo, total_steps=3 * 128)), RunDir(tmp_path))
     assert longer.updates == 3 and load(tmp_path / "checkpoints" / "final.pt")["meta"]["steps"] == 384
 
 
 def test_resume_refuses_another_setup(tmp_path):
     cfg = tiny(total_steps=128)
-    train(cfg, tmp_path)
+    train(cfg, RunDir(tmp_path))
     other = dataclasses.replace(cfg, arch=dataclasses.replace(cfg.arch, name="ca_gnn"))
     with pytest.raises(ValueError, match="arch: checkpoint 'ca_cc_gnn', config 'ca_gnn'"):
-        train(other, tmp_path)
+        train(other, RunDir(tmp_path))
 
 
 def test_bad_settings_are_named(tmp_path):
     with pytest.raises(ValueError, match="'gae' or 'nstep'"):
-        train(tiny(total_steps=128, advantage="td"), tmp_path / "a")
+        train(tiny(total_steps=128, advantage="td"), RunDir(tmp_path / "a"))
     with pytest.raises(ValueError, match="integers >= 1: num_minibatches=0"):
-        train(tiny(total_steps=128, num_minibatches=0), tmp_path / "d")
+        train(tiny(total_steps=128, num_minibatches=0), RunDir(tmp_path / "d"))
     with pytest.raises(ValueError, match="exceeds the rollout's num_envs x num_steps = 128 rows"):
-        train(tiny(total_steps=128, num_minibatches=129), tmp_path / "e")
+        train(tiny(total_steps=128, num_minibatches=129), RunDir(tmp_path / "e"))
     cfg = tiny(total_steps=128)
     cfg.arch.name = "mlp"
     with pytest.raises(ValueError, match="valid: id_mlp"):
-        train(cfg, tmp_path / "b")
+        train(cfg, RunDir(tmp_path / "b"))
     if not torch.cuda.is_available():
         cfg = tiny(total_steps=128)
         cfg.device = "cuda"
         with pytest.raises(ValueError, match="CUDA is not available"):
-            train(cfg, tmp_path / "c")
+            train(cfg, RunDir(tmp_path / "c"))
 
 
 def team_return(actor, env_name: str, episodes: int = 4, seed: int = 99) -> float:
@@ -189,7 +191,7 @@ def test_ca_cc_gnn_learns_hsn(tmp_path):
     cfg = tiny(total_steps=100_000, num_envs=64, num_steps=81, num_minibatches=4, update_epochs=4,
                checkpoint_every=10**9)
     cfg.seed = 0
-    train(cfg, tmp_path)
+    train(cfg, RunDir(tmp_path))
     actor, _ = load_actor(tmp_path / "checkpoints" / "final.pt")
     random_return, trained_return = team_return(None, "hsn"), team_return(actor, "hsn")
     # Measured (seeds 0, 1, 2): random -316, trained -172, -204, -174 after 100k steps.
@@ -202,8 +204,8 @@ def test_update_equals_the_plain_ppo_step():
     import copy
 
     from capcli.ppo import advantages, build_parts, update
-    from capcli.ppo_math import categorical_logprob_entropy, value_loss
-    from capcli.rollout import EpisodeStats, Rollout, collect
+    from capcli.ppo.functional import categorical_logprob_entropy, value_loss
+    from capcli.ppo.rollout import EpisodeStats, Rollout, collect
 
     cfg = tiny()
     a = cfg.algo

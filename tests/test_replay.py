@@ -13,7 +13,8 @@ from capcli.cli import app
 from capcli.errors import UserError
 from capcli.replay import replay_episode
 from capcli.store.episodes import write_episode_file
-from capcli.store.episodes_scene import DEFAULT_WORLDS, LOAD_COLOURS
+from capcli.envs.world import world_geometry
+from capcli.store.episodes.scene import LOAD_COLOURS
 
 runner = CliRunner()
 LUMBER_RGB = tuple(round(255 * c) for c in LOAD_COLOURS[0])
@@ -32,7 +33,7 @@ def _hmt_run(tmp_path: Path, carrying: bool, length: int = 6) -> Path:
     summary = {"split": "new-robots", "team_index": 0, "team_size": n, "episode": 0, "capabilities": [[0.7, 0.3], [0.0, 1.0]],
                "ids": [-1, -1], "return": -0.06, "steps": length, "quota_met": False, "quota_lumber": 2, "quota_concrete": 3}
     meta = {"env": "hmt", "arch": "ca_gnn", "seed": 0, "split": "new-robots", "experiment": "t",
-            "world": {**DEFAULT_WORLDS["hmt"]}, "num_episodes": 1}
+            "world": world_geometry("hmt"), "num_episodes": 1}
     write_episode_file(run_dir / "eval" / "new-robots.mcap", meta, [summary], [steps], step_seconds=0.1)
     return run_dir
 

@@ -17,7 +17,7 @@ from capcli.report._synth import synth_episodes, write_store
 from capcli.report.figures import write_figures
 from capcli.report.spec import ARCH_COLOUR
 from capcli.store.episodes import write_episode_file
-from capcli.store.runs import run_path
+from capcli.store.runs import RunDir
 
 ARCHS = ("id_mlp", "ca_mlp", "ca_cc_gnn")
 
@@ -27,12 +27,12 @@ def built(tmp_path_factory):
     """A 3-seed store with one truncated file, one missing split and two broken training logs."""
     store = tmp_path_factory.mktemp("store")
     write_store(store, seeds=3, teams=2, episodes=2, archs=ARCHS)
-    corrupt = run_path(store, "default", "hsn", "ca_mlp", 1) / "eval" / "new-teams.mcap"
+    corrupt = RunDir.of(store, "default", "hsn", "ca_mlp", 1).path / "eval" / "new-teams.mcap"
     data = corrupt.read_bytes()
     corrupt.write_bytes(data[: len(data) // 2])
-    (run_path(store, "default", "hmt", "ca_mlp", 2) / "eval" / "large-teams.mcap").unlink()
-    (run_path(store, "default", "hmt", "id_mlp", 0) / "train" / "progress.csv").write_text("a,b\n1,2\n")
-    (run_path(store, "default", "hmt", "id_mlp", 1) / "train" / "progress.csv").unlink()
+    (RunDir.of(store, "default", "hmt", "ca_mlp", 2).path / "eval" / "large-teams.mcap").unlink()
+    (RunDir.of(store, "default", "hmt", "id_mlp", 0).path / "train" / "progress.csv").write_text("a,b\n1,2\n")
+    (RunDir.of(store, "default", "hmt", "id_mlp", 1).path / "train" / "progress.csv").unlink()
     logger = logging.getLogger("capcli.report")
     records: list[logging.LogRecord] = []
     handler = logging.Handler()
@@ -126,7 +126,7 @@ def test_known_values_from_mcap_files(tmp_path):
         df = synth_episodes("hsn", "ca_gnn", seed, "train", teams=2, episodes=2)
         df["return"] = mean + np.array([-0.5, 0.5, -1.0, 1.0])
         df["connected_final"] = [True, False, False, False]
-        path = run_path(tmp_path, "exp", "hsn", "ca_gnn", seed) / "eval" / "train.mcap"
+        path = RunDir.of(tmp_path, "exp", "hsn", "ca_gnn", seed).path / "eval" / "train.mcap"
         rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
         write_episode_file(path, {"experiment": "exp", "env": "hsn", "arch": "ca_gnn", "seed": seed, "split": "train"},
                            [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()} for r in rows])

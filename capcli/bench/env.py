@@ -62,7 +62,7 @@ def _thread_counts() -> tuple[int, ...]:
     return (1,) if default == 1 else (1, default)
 
 
-def run_env_bench(json_lines: bool, seconds: float) -> None:
+def run_env_bench(json_lines: bool, seconds: float, batch_sizes: tuple[int, ...] = BATCH_SIZES) -> None:
     if seconds <= 0:
         raise UserError(f"--seconds must be > 0, got {seconds}")
     default = torch.get_num_threads()
@@ -71,7 +71,7 @@ def run_env_bench(json_lines: bool, seconds: float) -> None:
         for threads in _thread_counts():
             torch.set_num_threads(threads)
             for name in ENV_NAMES:
-                for b in BATCH_SIZES:
+                for b in batch_sizes:
                     row = measure(name, b, seconds)
                     rows.append(row)
                     if json_lines:

@@ -1,4 +1,5 @@
-"""``capcli bench train``: PPO training throughput per env x architecture (4-robot teams, default settings).
+"""``capcli bench train``: PPO training throughput per env x architecture (the composed config: 4-robot teams,
+default settings, plus any Hydra overrides).
 
 For each combination: end-to-end env steps/s (rollout + update, as in ``ppo.train``), the
 shares of rollout and update, and a compute bound: the same networks' work on the same batch
@@ -13,16 +14,18 @@ import json
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import torch
 
 from capcli.envs.api import Team
 from capcli.errors import UserError
 from capcli.policies import ARCHS
+from capcli.orchestration.config import compose
+from capcli.orchestration.schema import AlgoConfig
 from capcli.ppo import Parts, build_parts, update
-from capcli.rollout import EpisodeStats, Rollout, collect
-from capcli.ppo_math import categorical_logprob_entropy, clipped_policy_loss, value_loss
-from capcli.schema import AlgoConfig, TrainConfig
+from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, value_loss
+from capcli.ppo.rollout import EpisodeStats, Rollout, collect
 
 
 @dataclass
@@ -44,7 +47,7 @@ class TrainBenchRow:
     """Steps per process CPU second (all threads): on a shared machine, less disturbed by waiting."""
 
 
-def compute_bound_seconds(parts: Parts, buf: Rollout, a: AlgoConfig) -> float:
+def compute_bound_seconds(parts: Parts, buf: Rollout, algo: AlgoConfig) -> float:
     """Seconds for the networks' own work on one rollout's shapes (data from a real rollout).
 
     The same calls ``ppo.train`` makes, minus everything else: T actor forwards (inference
@@ -64,32 +67,31 @@ def compute_bound_seconds(parts: Parts, buf: Rollout, a: AlgoConfig) -> float:
     inputs = parts.actor.inputs(buf.obs.flatten(0, 1), team)
     adjacency, actions = buf.adjacency.flatten(0, 1).to(inputs.dtype), buf.actions.flatten(0, 1)
     old_logprob, target = buf.logprobs.flatten(0, 1), torch.zeros(rows, N, device=inputs.device)
-    mb = math.ceil(rows / a.num_minibatches)
-    for _ in range(a.update_epochs):
+    mb = math.ceil(rows / algo.num_minibatches)
+    for _ in range(algo.update_epochs):
         for lo in range(0, rows, mb):
             s = slice(lo, lo + mb)
             logits = parts.actor.forward_inputs(inputs[s], adjacency[s])
             logprob, entropy = categorical_logprob_entropy(logits, actions[s])
             v = parts.critic.forward_inputs(inputs[s])
-            loss = clipped_policy_loss(logprob, old_logprob[s], target[s] + 1.0, a.clip_coef).loss
-            loss = loss - a.ent_coef * entropy.mean() + a.vf_coef * value_loss(v, target[s], target[s], None)
+            loss = clipped_policy_loss(logprob, old_logprob[s], target[s] + 1.0, algo.clip_coef).loss
+            loss = loss - algo.ent_coef * entropy.mean() + algo.vf_coef * value_loss(v, target[s], target[s], None)
             parts.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             parts.optimizer.step()
     return time.perf_counter() - start
 
 
-def bench_one(env: str, arch: str, updates: int) -> TrainBenchRow:
-    cfg = TrainConfig()
-    cfg.env.name, cfg.arch.name = env, arch
-    a = cfg.algo
+def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = ()) -> TrainBenchRow:
+    cfg = compose([f"env={env}", f"arch={arch}", *overrides])
+    algo = cfg.algo
     device = torch.device("cpu")
     parts = build_parts(cfg, device)
-    buf = Rollout.allocate(a.num_steps, a.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device)
-    stats = EpisodeStats(a.num_envs, parts.env.metric_names, device)
+    buf = Rollout.allocate(algo.num_steps, algo.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device)
+    stats = EpisodeStats(algo.num_envs, parts.env.metric_names, device)
     obs = parts.env.reset(parts.resampler.team)
     obs = collect(parts, buf, obs, stats)  # warm-up: allocator, thread pool
-    update(parts, buf, a)
+    update(parts, buf, algo)
     # Fastest of ``updates`` repeats per phase: on a shared machine the minimum is the reading
     # least disturbed by other processes; bound and training alternate so both see the same load.
     rollout_s = update_s = bound_s = rollout_cpu = update_cpu = math.inf
@@ -97,23 +99,25 @@ def bench_one(env: str, arch: str, updates: int) -> TrainBenchRow:
         t0, c0 = time.perf_counter(), time.process_time()
         obs = collect(parts, buf, obs, stats)
         t1, c1 = time.perf_counter(), time.process_time()
-        update(parts, buf, a)
+        update(parts, buf, algo)
         t2, c2 = time.perf_counter(), time.process_time()
         rollout_s, update_s = min(rollout_s, t1 - t0), min(update_s, t2 - t1)
         rollout_cpu, update_cpu = min(rollout_cpu, c1 - c0), min(update_cpu, c2 - c1)
-        bound_s = min(bound_s, compute_bound_seconds(parts, buf, a))
-    steps = a.num_envs * a.num_steps
+        bound_s = min(bound_s, compute_bound_seconds(parts, buf, algo))
+    steps = algo.num_envs * algo.num_steps
     total = rollout_s + update_s
     return TrainBenchRow(
-        env, arch, a.num_envs, a.num_steps, cfg.env.team_size, torch.get_num_threads(),
+        env, arch, algo.num_envs, algo.num_steps, cfg.env.team_size, torch.get_num_threads(),
         end_to_end_sps=steps / total, rollout_share=rollout_s / total, update_share=update_s / total,
         rollout_sps=steps / rollout_s, update_sps=steps / update_s, bound_sps=steps / bound_s,
         of_bound=(steps / total) / (steps / bound_s), end_to_end_cpu_sps=steps / (rollout_cpu + update_cpu),
     )
 
 
-def run_train_bench(json_lines: bool, updates: int) -> list[TrainBenchRow]:
-    """Print one row per (threads, env, arch): 1 torch thread, then all of torch's threads if more."""
+def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = ()) -> list[TrainBenchRow]:
+    """Print one row per (threads, env, arch): 1 torch thread, then all of torch's threads if more.
+
+    ``overrides``: Hydra overrides of the composed config (e.g. ``algo.num_envs=256``)."""
     if updates < 1:
         raise UserError(f"--updates must be >= 1, got {updates}")
     rows = []
@@ -124,7 +128,7 @@ def run_train_bench(json_lines: bool, updates: int) -> list[TrainBenchRow]:
     for n_threads, env, arch in [(n, e, a) for n in sorted({1, threads}) for e in ("hsn", "hmt") for a in ARCHS]:
         torch.set_num_threads(n_threads)
         try:
-            row = bench_one(env, arch, updates)
+            row = bench_one(env, arch, updates, overrides)
         finally:
             torch.set_num_threads(threads)
         rows.append(row)

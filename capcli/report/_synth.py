@@ -130,14 +130,14 @@ def write_store(root: Path, seeds: int = 3, teams: int = 100, episodes: int = 10
                 experiment: str = "default", envs=("hmt", "hsn"), archs=ARCH_ORDER, splits=tuple(SIZES)) -> list[Path]:
     """A synthetic result store: eval/<split>.mcap per run and split, train/progress.csv per run."""
     from capcli.store.episodes import write_episode_file
-    from capcli.store.runs import run_path
+    from capcli.store.runs import RunDir
 
     written = []
     for env in envs:
         for arch in archs:
             for seed in range(seeds):
-                run = run_path(root, experiment, env, arch, seed)
-                write_progress(run / "train" / "progress.csv", env, arch, seed)
+                run = RunDir.of(root, experiment, env, arch, seed)
+                write_progress(run.progress_csv, env, arch, seed)
                 for split in splits:
                     if not applies(env, split, arch):
                         continue
@@ -145,7 +145,7 @@ def write_store(root: Path, seeds: int = 3, teams: int = 100, episodes: int = 10
                                         experiment=experiment)
                     metadata = {"experiment": experiment, "env": env, "arch": arch, "seed": seed, "split": split}
                     rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
-                    path = run / "eval" / f"{split}.mcap"
+                    path = run.eval_path(split)
                     write_episode_file(path, metadata, _plain(rows))
                     written.append(path)
     return written

@@ -17,13 +17,11 @@ import pyarrow.compute as pc
 
 from capcli.errors import UserError
 from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
-from capcli.store.episodes_read import concat_episode_tables, read_episode_table
-from capcli.store.runs import RunDir, find_runs
+from capcli.store.episodes import concat_episode_tables, read_episode_table
+from capcli.store.runs import RETURN_KEY, STEP_KEY, RunDir, find_runs
 
 log = logging.getLogger("capcli.report")
 
-STEP_COLUMN = "time/total_timesteps"
-RETURN_COLUMN = "rollout/ep_return_mean"
 
 
 @dataclass
@@ -161,19 +159,19 @@ def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
 def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
     frames = []
     for run in runs:
-        path = run.train_dir / "progress.csv"
+        path = run.progress_csv
         if not path.exists():
             data.notes.append(f"{run.name}: no training log (train/progress.csv)")
             continue
         try:
-            curve = pd.read_csv(path, usecols=lambda c: c in (STEP_COLUMN, RETURN_COLUMN))
+            curve = pd.read_csv(path, usecols=lambda c: c in (STEP_KEY, RETURN_KEY))
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
             message = f"skipped unreadable training log {path}: {err}"
             log.warning(message)
             data.warnings.append(message)
             continue
-        if STEP_COLUMN not in curve.columns or RETURN_COLUMN not in curve.columns:
-            data.notes.append(f"{path} has no {STEP_COLUMN!r} / {RETURN_COLUMN!r} columns: no training curve")
+        if STEP_KEY not in curve.columns or RETURN_KEY not in curve.columns:
+            data.notes.append(f"{path} has no {STEP_KEY!r} / {RETURN_KEY!r} columns: no training curve")
             continue
         curve = curve.apply(pd.to_numeric, errors="coerce").dropna()
         if curve.empty:
@@ -181,7 +179,7 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             continue
         frames.append(pd.DataFrame({
             "env": run.env, "arch": run.arch, "seed": run.seed,
-            "step": curve[STEP_COLUMN].to_numpy(float), "return": curve[RETURN_COLUMN].to_numpy(float),
+            "step": curve[STEP_KEY].to_numpy(float), "return": curve[RETURN_KEY].to_numpy(float),
         }))
     if not frames:
         return pd.DataFrame(columns=["env", "arch", "seed", "step", "return"])

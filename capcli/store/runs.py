@@ -1,6 +1,8 @@
 """Run folders of the result store: layout, status, config snapshot, and a per-run lock.
 
-``STORE/<experiment>/<env>/<arch>/seed_<k>/`` holds everything of one run (DESIGN.md §6).
+``STORE/<experiment>/<env>/<arch>/seed_<k>/`` holds everything of one run (docs/architecture.md,
+"The result store"). ``RunDir`` is the only code that spells this layout; the names of the
+training log's columns that the report reads are defined here too.
 The lock is an ``fcntl.flock`` on ``.lock``: the kernel drops it when its process dies, so a
 killed trainer never leaves a lock that blocks the next one.
 """
@@ -13,7 +15,7 @@ import os
 import socket
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -31,13 +33,24 @@ class CorruptRunError(UserError):
     """run.json exists but cannot be read."""
 
 
-def run_path(root: str | Path, experiment: str, env: str, arch: str, seed: int) -> Path:
-    return Path(root) / experiment / env / arch / f"seed_{seed}"
+PROGRESS_CSV = "progress.csv"
+"""The training log in ``train/`` (SB3's CSV writer), one row per logged update."""
+STEP_KEY = "time/total_timesteps"
+"""Log column: env steps done."""
+RETURN_KEY = "rollout/ep_return_mean"
+"""Log column: mean team return of the episodes finished in the update's rollout."""
+EPISODE_KEYS = {"return": RETURN_KEY, "length": "rollout/ep_len_mean", "episodes": "rollout/episodes"}
+"""Log columns of the episode statistics; any other metric ``m`` is logged as ``rollout/m_mean``."""
 
 
 @dataclass(frozen=True)
 class RunDir:
     path: Path
+
+    @classmethod
+    def of(cls, root: str | Path, experiment: str, env: str, arch: str, seed: int) -> "RunDir":
+        """The run folder of (experiment, env, arch, seed) under the store ``root``."""
+        return cls(Path(root) / experiment / env / arch / f"seed_{seed}")
 
     # --- identity, from the layout ---------------------------------------------------
     @property
@@ -88,6 +101,10 @@ class RunDir:
     @property
     def eval_dir(self) -> Path:
         return self.path / "eval"
+
+    @property
+    def progress_csv(self) -> Path:
+        return self.train_dir / PROGRESS_CSV
 
     def eval_path(self, split: str) -> Path:
         return self.eval_dir / f"{split}.mcap"
@@ -202,7 +219,3 @@ def find_runs(
             runs.append(RunDir(path))
     return sorted(runs, key=lambda r: (r.experiment, r.env, r.arch, r.seed))
 
-
-def to_record(cfg: Any) -> dict[str, Any]:
-    """A dataclass config as a plain dict (for run.json)."""
-    return asdict(cfg)

@@ -19,22 +19,22 @@ from typing import Any, Callable, Sequence
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from capcli.config import compose, conf_dir, describe_config_error, to_train_config
+from capcli.orchestration.config import compose, conf_dir, describe_config_error, to_train_config
 from capcli.errors import UserError
-from capcli.progress import TrainProgress
+from capcli.orchestration.progress import TrainProgress
 from capcli.provenance import versions
-from capcli.schema import TrainConfig
+from capcli.orchestration.schema import TrainConfig
 from capcli.store.atomic import atomic_write_json
-from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, run_path, write_config
+from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, write_config
 
 # Keys that may differ between two invocations of the same run without changing its result.
 _INCIDENTAL_KEYS = ("force", "store", "device", "torch_threads")
 
 
 def run_dir_for(cfg: TrainConfig) -> RunDir:
-    return RunDir(run_path(cfg.store.root, cfg.experiment.name, cfg.env.name, cfg.arch.name, cfg.seed))
+    return RunDir.of(cfg.store.root, cfg.experiment.name, cfg.env.name, cfg.arch.name, cfg.seed)
 
 
 def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
@@ -99,7 +99,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             try:
                 from capcli import ppo
 
-                result = ppo.train(cfg, run.path, on_progress=on_progress)
+                result = ppo.train(cfg, run, on_progress=on_progress)
             except Exception as err:  # the run's own failure: record it, let the sweep go on
                 tail = traceback.format_exc(limit=8)
                 message = f"{type(err).__name__}: {err}"
@@ -193,7 +193,7 @@ def _check_store(root: str) -> None:
 
 def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None) -> int:
     """What ``capcli train`` does; returns the exit code."""
-    from capcli.progress import print_sweep_table
+    from capcli.orchestration.progress import print_sweep_table
 
     overrides = list(overrides)
     if cfg_only is not None and cfg_only not in ("job", "hydra", "all"):

@@ -9,20 +9,6 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-DEFAULT_WORLDS: dict[str, dict[str, Any]] = {
-    "hsn": {"arena": [-1.6, 1.6, -1.0, 1.0], "zones": [], "step_seconds": 0.033 * 29},
-    "hmt": {
-        "arena": [-1.0, 1.0, -1.0, 1.0],
-        "zones": [
-            {"name": "lumber depot", "center": [0.5, 0.5], "radius": 0.2},
-            {"name": "concrete depot", "center": [-0.5, 0.5], "radius": 0.2},
-            {"name": "construction site", "center": [0.0, -0.5], "radius": 0.2},
-        ],
-        "step_seconds": 0.1,
-    },
-}
-"""Geometry per env (DESIGN.md §3), used when a file's metadata has no ``world``."""
-
 ZONE_COLOURS = {"lumber depot": (0.55, 0.35, 0.15), "concrete depot": (0.55, 0.55, 0.6), "construction site": (0.2, 0.6, 0.25)}
 LOAD_COLOURS = ((0.55, 0.35, 0.15), (0.55, 0.55, 0.6))
 """HMT robots carrying lumber / concrete take their depot's colour; empty robots are blue."""
@@ -31,7 +17,12 @@ ROBOT_RADIUS = 0.05
 
 
 def world_for(env: str, world: dict[str, Any] | None) -> dict[str, Any]:
-    return world if world else DEFAULT_WORLDS.get(env, DEFAULT_WORLDS["hsn"])
+    """The file's own ``world``, or (older files) the env's geometry from ``capcli.envs.world``."""
+    if world:
+        return world
+    from capcli.envs.world import world_geometry
+
+    return world_geometry(env if env in ("hsn", "hmt") else "hsn")
 
 
 def robot_colour(env: str, load: Sequence[float]) -> tuple[float, float, float]:

@@ -131,9 +131,3 @@ def categorical_logprob_entropy(logits: torch.Tensor, actions: torch.Tensor) -> 
     entropy = -(log_probs.exp() * log_probs).sum(-1)
     return logprob, entropy
 
-
-def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Categorical samples by the Gumbel-max trick (one rand call, reproducible with ``generator``)."""
-    u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
-    gumbel = -torch.log(-torch.log(u.clamp_(1e-20, 1.0 - 1e-7)))
-    return (logits + gumbel).argmax(-1)

@@ -1,4 +1,4 @@
-"""Hydra composition of ``conf/`` against the typed schema in ``capcli.schema``.
+"""Hydra composition of ``conf/`` against the typed schema in ``capcli.orchestration.schema``.
 
 The schema is registered in Hydra's ConfigStore as ``capcli_schema`` (the first entry of
 ``conf/config.yaml``'s defaults), so every composed config is type-checked and closed.
@@ -13,7 +13,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from capcli.errors import UserError
-from capcli.schema import TrainConfig
+from capcli.orchestration.schema import TrainConfig
 
 SCHEMA_NAME = "capcli_schema"
 GROUPS = ("env", "arch", "algo", "experiment")
@@ -28,7 +28,7 @@ register_schema()
 
 def conf_dir() -> Path:
     """The config tree: ``conf/`` beside the package (a source checkout or editable install)."""
-    path = Path(__file__).resolve().parent.parent / "conf"
+    path = Path(__file__).resolve().parents[2] / "conf"
     if not (path / "config.yaml").is_file():
         raise UserError(f"capcli's config tree was not found at {path}; install capcli from its source folder (pip install -e .)")
     return path
@@ -78,5 +78,5 @@ def describe_config_error(err: BaseException) -> str:
     hints = "; ".join(f"{g}: {', '.join(group_options(g))}" for g in GROUPS)
     return (
         f"bad configuration: {' '.join(parts)}\n"
-        f"valid group options: {hints}. Keys and types: capcli/schema.py; show the composed config with `capcli train --cfg job`."
+        f"valid group options: {hints}. Keys and types: capcli/orchestration/schema.py; show the composed config with `capcli train --cfg job`."
     )

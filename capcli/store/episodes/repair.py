@@ -42,7 +42,7 @@ def repair(path: str | Path, out: str | Path | None = None) -> str:
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
 
-    from capcli.store.episodes_format import CHUNK_SIZE, EPISODE_TOPIC, METADATA_NAME
+    from capcli.store.episodes.format import CHUNK_SIZE, EPISODE_TOPIC, METADATA_NAME
 
     path = Path(path)
     if not path.is_file():

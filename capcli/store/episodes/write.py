@@ -1,22 +1,4 @@
-"""Episode files: one MCAP per run and split, the canonical record of every evaluation episode.
-
-Layout (DESIGN.md §7). Topics, JSON-encoded with JSON Schema schemas except ``/scene``:
-
-- ``/episode``: one summary per episode (team, capabilities, ids, return, steps, env metrics,
-  per-step series). Written after the ``/state`` of its batch, into chunks of its own, so a
-  reader that asks only for ``/episode`` never decompresses per-step data.
-- ``/state``: per episode, one message per step ``t = 0..steps``: the state after ``t`` steps
-  and the actions and team reward of step ``t`` (``null`` at ``t = 0``, the reset state).
-- ``/scene``: ``foxglove.SceneUpdate`` (protobuf, the official schema) for Foxglove's 3D panel.
-
-log_time is simulated time: episodes are laid end to end (one step of gap between them), so it
-increases through the file and each summary carries its episode's ``[log_time_start,
-log_time_end]`` range, which is how ``iter_steps`` seeks one episode. A metadata record named
-``capcli`` holds the run's config, versions, split, split seed and the sampled teams.
-
-Files are written under a temporary name and renamed when complete; ``repair`` salvages the
-complete episodes of a file cut short some other way (a copy interrupted, a full disk).
-"""
+"""Writing episode files: ``EpisodeWriter`` streams batches; ``write_episode_file`` writes one at once."""
 
 from __future__ import annotations
 
@@ -30,7 +12,7 @@ import numpy as np
 
 from capcli import __version__
 from capcli.store.atomic import publish
-from capcli.store.episodes_format import (
+from capcli.store.episodes.format import (
     CHUNK_SIZE,
     EPISODE_SCHEMA,
     EPISODE_TOPIC,
@@ -39,7 +21,6 @@ from capcli.store.episodes_format import (
     STATE_DECIMALS,
     STATE_SCHEMA,
     STATE_TOPIC,
-    EpisodeFileError,
     encode_json,
     metadata_strings,
 )
@@ -146,7 +127,7 @@ class EpisodeWriter:
         rewards = [None, *np.asarray(steps.rewards, dtype=np.float64).tolist()]
         channel, add = self._channels[STATE_TOPIC], self._writer.add_message
         if scene:
-            from capcli.store.episodes_scene import SceneFrames
+            from capcli.store.episodes.scene import SceneFrames
 
             scene_channel, frames = self._scene(), SceneFrames(self.env, self.world, record.get("capabilities", []), k)
         for t in range(steps.length + 1):
@@ -204,12 +185,3 @@ def write_episode_file(
         writer.write_batch(summaries, records, scenes)
     return Path(path)
 
-
-# Reading and repair live in their own modules; re-exported here so callers need one import.
-from capcli.store.episodes_read import count_episodes, iter_steps, read_episodes, read_metadata, read_summaries  # noqa: E402
-from capcli.store.episodes_repair import repair  # noqa: E402  (re-exported: cli.py imports it from here)
-
-__all__ = [
-    "EPISODE_TOPIC", "SCENE_TOPIC", "STATE_TOPIC", "count_episodes", "EpisodeFileError", "EpisodeSteps", "EpisodeWriter", "iter_steps", "read_episodes",
-    "read_metadata", "read_summaries", "repair", "write_episode_file",
-]

@@ -16,7 +16,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from capcli.errors import UserError
-from capcli.store.episodes_format import (
+from capcli.store.episodes.format import (
     EPISODE_TOPIC,
     IDENTITY_COLUMNS,
     MCAP_MAGIC,

@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import math
-import sys
 import time
 from typing import Any
 
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from rich.progress import Progress
+
+from capcli.console import fmt, print_table, progress_bar, stderr_console
 
 LINE_EVERY_S = 10.0
 """Seconds between plain progress lines when not on a terminal."""
-
-
-def stderr_console() -> Console:
-    return Console(file=sys.stderr, soft_wrap=True)
 
 
 class TrainProgress:
@@ -34,17 +28,13 @@ class TrainProgress:
         return self
 
     def _start_bar(self) -> None:
-        self._progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(bar_width=20), MofNCompleteColumn(),
-            TextColumn("{task.fields[sps]:>8} steps/s  return {task.fields[ret]}"), TimeElapsedColumn(),
-            console=self.console, transient=False,
-        )
+        self._progress = progress_bar(self.console, "[bold]{task.description}",
+                                      "{task.fields[sps]:>8} steps/s  return {task.fields[ret]}", bar_width=20)
         self._progress.start()
         self._task = self._progress.add_task(self.name, total=None, sps="-", ret="-")
 
     def update(self, stats: dict[str, Any]) -> None:
-        ret = stats.get("ep_return_mean", float("nan"))
-        ret_text = "-" if ret is None or (isinstance(ret, float) and math.isnan(ret)) else f"{ret:.3f}"
+        ret_text = fmt(stats.get("ep_return_mean"))
         if self.live and self._progress is None:
             self._start_bar()
         if self._progress is not None:
@@ -69,23 +59,12 @@ class TrainProgress:
             self._progress.stop()
 
 
-def _fmt_return(value: Any) -> str:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        return "-"
-    return "-" if math.isnan(value) else f"{value:.3f}"
-
-
 def print_sweep_table(outcomes: list[dict[str, Any]], missing: int = 0) -> None:
     """The closing table of a sweep on stdout: one row per run."""
-    table = Table(title=f"capcli train: {len(outcomes)} run(s)")
-    for column in ("run", "status", "steps", "return", "wall s", "error"):
-        table.add_column(column, overflow="fold")
-    for o in sorted(outcomes, key=lambda o: o.get("run", "")):
-        table.add_row(str(o.get("run", "?")), str(o.get("status", "?")), f"{int(o.get('steps') or 0):,}",
-                      _fmt_return(o.get("return")), f"{float(o.get('wall_s') or 0):.1f}", str(o.get("error", ""))[:300])
-    console = Console(width=max(100, Console().width))
-    console.print(table)
+    rows = [(str(o.get("run", "?")), str(o.get("status", "?")), f"{int(o.get('steps') or 0):,}", fmt(o.get("return")),
+             f"{float(o.get('wall_s') or 0):.1f}", str(o.get("error", ""))[:300])
+            for o in sorted(outcomes, key=lambda o: o.get("run", ""))]
+    console = print_table(f"capcli train: {len(outcomes)} run(s)", ("run", "status", "steps", "return", "wall s", "error"),
+                          rows, min_width=100)
     if missing:
         console.print(f"{missing} job(s) reported no result (crashed or killed before finishing); re-run the same command to resume them")

@@ -1,4 +1,4 @@
-"""``capcli evaluate --split S``: every finished run, zero-shot, on the split's teams -> ``eval/S.mcap``.
+"""The store-level command, ``capcli evaluate --split S``: every finished run, zero-shot, on the split's teams -> ``eval/S.mcap``.
 
 The teams come from ``teams.sample_split(env, split, size, n_teams, split_seed)`` and the envs'
 start states and quotas from a seed derived from (split seed, split, size) alone, so every
@@ -17,6 +17,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from capcli import study
+from capcli.console import fmt, print_table, progress_bar, stderr_console
 from capcli.errors import UserError
 
 SCENES = ("first", "all", "none")
@@ -63,45 +65,22 @@ class Outcome:
 
 def env_seed(split_seed: int, split: str, size: int) -> int:
     """The eval envs' seed: a function of the split only, never of the run."""
-    from capcli.envs.teams import SPLITS
-
-    words = [split_seed & 0xFFFFFFFF, (split_seed >> 32) & 0xFFFFFFFF, SPLITS.index(split), size, 0xE7A1]
+    words = [split_seed & 0xFFFFFFFF, (split_seed >> 32) & 0xFFFFFFFF, study.SPLITS.index(split), size, 0xE7A1]
     return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> 1)
 
 
-def world_geometry(env_name: str) -> dict[str, Any]:
-    """Arena, zones and seconds per decision step, from the env modules (drawn by Foxglove and replay)."""
-    if env_name == "hsn":
-        from capcli.envs import hsn
-
-        (x, y) = hsn.ARENA
-        return {"arena": [-x, x, -y, y], "zones": [], "step_seconds": hsn.SUBSTEPS * hsn.DT}
-    from capcli.envs import hmt
-
-    zones = [("lumber depot", hmt.LUMBER_DEPOT), ("concrete depot", hmt.CONCRETE_DEPOT), ("construction site", hmt.SITE)]
-    return {
-        "arena": [-1.0, 1.0, -1.0, 1.0],
-        "zones": [{"name": name, "center": list(centre), "radius": hmt.ZONE_RADIUS} for name, centre in zones],
-        "step_seconds": hmt.DT,
-    }
-
-
 def _check(options: EvalOptions) -> list[int] | None:
-    from capcli.envs import ENV_NAMES
-    from capcli.envs.teams import DEFAULT_SIZES, SPLITS
-    from capcli.policies import ARCHS
-
-    if options.split not in SPLITS:
-        raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(SPLITS)}")
-    if options.env is not None and options.env not in ENV_NAMES:
-        raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(ENV_NAMES)}")
-    if options.arch is not None and options.arch not in ARCHS:
-        raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(ARCHS)}")
+    if options.split not in study.SPLITS:
+        raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(study.SPLITS)}")
+    if options.env is not None and options.env not in study.ENVS:
+        raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(study.ENVS)}")
+    if options.arch is not None and options.arch not in study.ARCHS:
+        raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(study.ARCHS)}")
     if options.scene not in SCENES:
         raise UserError(f"unknown --scene {options.scene!r}; expected one of {', '.join(SCENES)}")
     if options.teams < 1 or options.episodes < 1:
         raise UserError(f"--teams and --episodes must be >= 1, got {options.teams} and {options.episodes}")
-    sizes = list(options.sizes) if options.sizes else list(DEFAULT_SIZES[options.split])
+    sizes = list(options.sizes) if options.sizes else list(study.TEAM_SIZES[options.split])
     if options.split == "train" and sizes != [4]:
         raise UserError(f"split 'train' holds the paper's 5 training teams of 4 robots; drop --sizes (got {sizes})")
     return sizes
@@ -121,8 +100,9 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
     """Evaluate one finished run on every size of the split and write its episode file."""
     from capcli.envs import make_env
     from capcli.envs.teams import NEW_ROBOT_RANGES
-    from capcli.evaluate_rollout import rollout, summarise
-    from capcli.ppo import load_actor
+    from capcli.envs.world import world_geometry
+    from capcli.evaluation.rollout import rollout, summarise
+    from capcli.policies import load_actor
     from capcli.store.episodes import EpisodeWriter
 
     start = time.perf_counter()
@@ -166,17 +146,14 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
 
 
 def _skip_reason(run: Any, options: EvalOptions) -> str | None:
-    from capcli.policies import ARCHS
-
     status = run.status
     if status != "done":
         return f"not finished (status {status}); finish it with `capcli train` first"
     if not run.final_checkpoint.is_file():
         return f"status done but no final checkpoint at {run.final_checkpoint}; retrain it with --force"
-    spec = ARCHS.get(run.arch)
-    if spec is None:
+    if run.arch not in study.ARCHS:
         return f"unknown architecture {run.arch!r} in the store layout"
-    if options.split == "new-robots" and spec.uses_ids:
+    if not study.applies(run.env, options.split, run.arch):
         return f"{run.arch} is an ID architecture and cannot act for robots outside the training pool"
     return None
 
@@ -194,7 +171,6 @@ def _kept(name: str, path: Path, say: Callable[[str], None]) -> Outcome:
 
 def evaluate_store(options: EvalOptions) -> int:
     """Evaluate every finished run that matches; 0, or 1 if some run failed to evaluate."""
-    from capcli.progress import stderr_console
     from capcli.store.runs import find_runs
 
     sizes = _check(options)
@@ -252,10 +228,7 @@ class _Bar:
 
     def __enter__(self) -> "_Bar":
         if self.console.is_terminal and self.total:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-            self.progress = Progress(TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(),
-                                     TextColumn("{task.description}"), TimeElapsedColumn(), console=self.console)
+            self.progress = progress_bar(self.console, "[bold]evaluate", "{task.description}")
             self.progress.start()
             self.task = self.progress.add_task("", total=self.total)
         return self
@@ -273,13 +246,7 @@ class _Bar:
 
 
 def _print_table(split: str, outcomes: list[Outcome]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title=f"capcli evaluate --split {split}: {len(outcomes)} run(s)")
-    for column in ("run", "split", "status", "episodes", "mean return", "file"):
-        table.add_column(column, overflow="fold")
-    for o in sorted(outcomes, key=lambda o: o.run):
-        ret = "-" if math.isnan(o.mean_return) else f"{o.mean_return:.3f}"
-        table.add_row(o.run, split, o.status if not o.note else f"{o.status}: {o.note}", str(o.episodes or "-"), ret, o.file)
-    Console(width=max(120, Console().width)).print(table)
+    rows = [(o.run, split, o.status if not o.note else f"{o.status}: {o.note}", str(o.episodes or "-"), fmt(o.mean_return),
+             o.file) for o in sorted(outcomes, key=lambda o: o.run)]
+    print_table(f"capcli evaluate --split {split}: {len(outcomes)} run(s)",
+                ("run", "split", "status", "episodes", "mean return", "file"), rows)

@@ -1,49 +1,30 @@
-"""Checkpoint plumbing for ``capcli.ppo``: RNG states as plain tensors/lists, the SB3 logger
-that appends on resume. Everything here round-trips through ``torch.load(weights_only=True)``.
+"""The training log: SB3's logger writing ``progress.csv`` and TensorBoard events, appending on resume.
+
+Column names come from ``capcli.store.runs`` (``STEP_KEY``, ``RETURN_KEY``, ...), which the
+report reads too.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import random
 import sys
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-import torch
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, TensorBoardOutputFormat
 
-STEP_KEY = "time/total_timesteps"
+from capcli.store.runs import EPISODE_KEYS, PROGRESS_CSV, STEP_KEY
 
 
-def rng_state(generator: torch.Generator) -> dict[str, Any]:
-    """Every random stream the training loop may touch, in weights_only-loadable form."""
-    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
-    py_version, py_state, py_gauss = random.getstate()
-    state: dict[str, Any] = {
-        "torch": torch.get_rng_state(),
-        "generator": generator.get_state(),
-        "numpy": {"name": np_name, "keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
-                  "has_gauss": int(np_has_gauss), "gauss": float(np_gauss)},
-        "python": {"version": py_version, "state": list(py_state), "gauss": py_gauss},
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def load_rng_state(state: dict[str, Any], generator: torch.Generator) -> None:
-    # RNG states are CPU byte tensors even when the checkpoint was mapped onto a GPU.
-    torch.set_rng_state(state["torch"].cpu())
-    generator.set_state(state["generator"].cpu())
-    n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].cpu().numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+def log(logger: Logger, timing: dict[str, float], episodes: dict[str, float], losses: dict[str, float]) -> None:
+    """One row: ``time/*``, ``rollout/ep_return_mean``, ``rollout/ep_len_mean``, ``rollout/<metric>_mean``, ``train/*``."""
+    for name, value in timing.items():
+        logger.record(f"time/{name}", value)
+    for name, value in episodes.items():
+        logger.record(EPISODE_KEYS.get(name, f"rollout/{name}_mean"), value)
+    for name, value in losses.items():
+        logger.record(f"train/{name}", value)
+    logger.dump(step=int(timing["total_timesteps"]))
 
 
 def _keep_csv_rows(path: Path, max_step: int) -> tuple[list[str], str]:
@@ -79,7 +60,7 @@ def make_logger(folder: Path, stdout: bool, resume_step: int | None) -> Logger:
     and the writer is told its columns.
     """
     folder.mkdir(parents=True, exist_ok=True)
-    csv_path = folder / "progress.csv"
+    csv_path = folder / PROGRESS_CSV
     header, kept = _keep_csv_rows(csv_path, resume_step) if resume_step is not None else ([], "")
     csv_format = CSVOutputFormat(str(csv_path))
     if header:

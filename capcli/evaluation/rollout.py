@@ -10,11 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from capcli.envs.api import Team
+from capcli.envs.summary import summary_columns
+from capcli.policies import act
 from capcli.store.episodes import EpisodeSteps
 
 
@@ -54,8 +55,6 @@ class Rollouts:
 @torch.no_grad()
 def rollout(env: Any, actor: nn.Module, team: Team, greedy: bool = True, generator: torch.Generator | None = None) -> Rollouts:
     """Reset ``env`` with ``team`` and step it until every env's episode has ended."""
-    from capcli.ppo import act
-
     B, device = env.num_envs, env.device
     obs = env.reset(team)
     quotas = env.quotas.clone() if hasattr(env, "quotas") else None
@@ -65,10 +64,10 @@ def rollout(env: Any, actor: nn.Module, team: Team, greedy: bool = True, generat
     terminated = torch.zeros(B, dtype=torch.bool, device=device)
     running = torch.ones(B, dtype=torch.bool, device=device)
     for t in range(env.max_steps):
-        a = act(actor, obs, team, env.adjacency, greedy=greedy, generator=generator)
-        result = env.step(a)
+        step_actions = act(actor, obs, team, env.adjacency, greedy=greedy, generator=generator)
+        result = env.step(step_actions)
         obs = result.obs
-        actions.append(a)
+        actions.append(step_actions)
         rewards.append(result.reward)
         for name in metrics:
             metrics[name].append(result.metrics[name])
@@ -91,64 +90,23 @@ def rollout(env: Any, actor: nn.Module, team: Team, greedy: bool = True, generat
     )
 
 
-def _at(series: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """``series[step[b], b]`` for a ``(T, B)`` series."""
-    return series.gather(0, step.unsqueeze(0)).squeeze(0)
-
-
-def _by_step(series: torch.Tensor, length: torch.Tensor, max_steps: int) -> torch.Tensor:
-    """``(max_steps, B)``: the series of each episode, padded with its last value (as the paper's figures do)."""
-    t = torch.arange(max_steps).unsqueeze(1)
-    return series.gather(0, torch.minimum(t, length.unsqueeze(0) - 1).expand(-1, series.shape[1]))
-
-
-def summarise(env_name: str, r: Rollouts, team: Team, max_steps: int, split: str, episodes_per_team: int,
-              team_offset: int = 0) -> list[dict[str, Any]]:
-    """One ``/episode`` summary per env of the batch, field names as DESIGN.md §7 / the report reads them."""
+def summarise(env_name: str, r: Rollouts, team: Team, max_steps: int, split: str,
+              episodes_per_team: int) -> list[dict[str, Any]]:
+    """One ``/episode`` summary per env of the batch: the common columns, then the env's own
+    (``capcli.envs.summary``); field names as docs/architecture.md ("Episode files") lists them."""
     B, length = team.num_envs, r.length
-    alive = r.alive.float()
-    last = length - 1
     columns: dict[str, Any] = {
-        "team_index": (torch.arange(B) // episodes_per_team + team_offset).tolist(),
+        "team_index": (torch.arange(B) // episodes_per_team).tolist(),
         "episode": (torch.arange(B) % episodes_per_team).tolist(),
         "capabilities": team.capabilities.tolist(),
         "ids": team.ids.tolist(),
         "return": r.returns.tolist(),
         "steps": length.tolist(),
     }
-    m = r.metrics
-    if env_name == "hsn":
-        columns.update(
-            overlap=((m["overlap"] * alive).sum(0) / length).tolist(),
-            connected_final=(_at(m["connected"], last) > 0.5).tolist(),
-            connected_frac=((m["connected"] * alive).sum(0) / length).tolist(),
-            violations=(m["violations"] * alive).sum(0).tolist(),
-            collisions=(m["collisions"] * alive).sum(0).tolist(),
-            boundary_violations=(m["boundary_violations"] * alive).sum(0).tolist(),
-            connected_by_step=(_by_step(m["connected"], length, max_steps) > 0.5).T.tolist(),
-        )
-    elif env_name == "hmt":
-        assert r.quotas is not None
-        columns.update(
-            steps_to_quota=torch.where(r.terminated, length, max_steps).tolist(),
-            quota_met=(_at(m["quota_met"], last) > 0.5).tolist(),
-            surplus=_at(m["surplus"], last).tolist(),
-            quota_lumber=r.quotas[:, 0].round().long().tolist(),
-            quota_concrete=r.quotas[:, 1].round().long().tolist(),
-            quota_met_by_step=(_by_step(m["quota_met"], length, max_steps) > 0.5).T.tolist(),
-            lumber_remaining_by_step=_rounded(_by_step(m["lumber_remaining"], length, max_steps).T),
-            concrete_remaining_by_step=_rounded(_by_step(m["concrete_remaining"], length, max_steps).T),
-        )
-    else:
-        raise ValueError(f"no episode summary for env {env_name!r}; expected hsn or hmt")
+    columns.update(summary_columns(env_name, r.metrics, length, r.terminated, r.quotas, max_steps))
     size = team.size
     keys = list(columns)
     return [
         {"split": split, "team_size": size, **dict(zip(keys, values))}
         for values in zip(*(columns[k] for k in keys))
     ]
-
-
-def _rounded(x: torch.Tensor) -> list:
-    """Fractions to 6 decimals: float32 noise in JSON is bytes, not information."""
-    return np.round(x.double().numpy(), 6).tolist()

@@ -1,18 +1,17 @@
-"""Rollouts for ``capcli.ppo``: preallocated ``(T, B, ...)`` buffers, episode statistics, and
+"""The training rollout of ``capcli.ppo``: preallocated ``(T, B, ...)`` buffers, episode statistics, and
 the collection loop (stochastic actions, masked resets, training-team resampling)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from capcli.envs.api import Team
-from capcli.ppo_math import log_softmax, sample_actions
-
-if TYPE_CHECKING:
-    from capcli.ppo import Parts
+from capcli.policies import sample_actions
+from capcli.ppo.functional import log_softmax
+from capcli.ppo.parts import Parts
 
 
 @dataclass

@@ -1,0 +1,49 @@
+"""The small shared formatting of every command: stderr console, NaN-safe numbers, tables, progress bars.
+
+rich draws live bars only on a terminal; elsewhere (CI, pipes, Slurm, CliRunner) callers print
+plain lines. Every closing table of ``capcli train``, ``evaluate`` and ``runs`` goes through
+``print_table``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any, Sequence
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+
+def stderr_console() -> Console:
+    return Console(file=sys.stderr, soft_wrap=True)
+
+
+def fmt(value: Any, spec: str = ".3f") -> str:
+    """``value`` formatted with ``spec``; "-" for None, NaN or anything that is not a number."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return "-"
+    return "-" if math.isnan(number) else format(number, spec)
+
+
+def print_table(title: str, columns: Sequence[str], rows: Sequence[Sequence[str]], min_width: int = 120,
+                console: Console | None = None) -> Console:
+    """A rich table on stdout (at least ``min_width`` wide, so paths are not folded early)."""
+    table = Table(title=title)
+    for column in columns:
+        table.add_column(column, overflow="fold")
+    for row in rows:
+        table.add_row(*row)
+    console = console or Console(width=max(min_width, Console().width))
+    console.print(table)
+    return console
+
+
+def progress_bar(console: Console, label: str, *middle: ProgressColumn | str, bar_width: int | None = None) -> Progress:
+    """The bar every command draws: ``label``, bar, done/total, ``middle`` columns, elapsed time."""
+    columns = [TextColumn(label), BarColumn(bar_width=bar_width), MofNCompleteColumn(),
+               *(TextColumn(c) if isinstance(c, str) else c for c in middle), TimeElapsedColumn()]
+    return Progress(*columns, console=console, transient=False)

@@ -1,0 +1,35 @@
+"""Using a trained actor: load it from a checkpoint, sample or pick its actions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from capcli.envs.api import Team
+from capcli.policies.registry import make_actor
+
+
+def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Categorical samples by the Gumbel-max trick (one rand call, reproducible with ``generator``)."""
+    u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
+    gumbel = -torch.log(-torch.log(u.clamp_(1e-20, 1.0 - 1e-7)))
+    return (logits + gumbel).argmax(-1)
+
+
+def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
+    """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta."""
+    ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
+    meta = ckpt["meta"]
+    actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"]).to(device)
+    actor.load_state_dict(ckpt["actor"])
+    return actor.eval(), meta
+
+
+@torch.no_grad()
+def act(actor: nn.Module, obs: torch.Tensor, team: Team, adjacency: torch.Tensor, *, greedy: bool = True,
+        generator: torch.Generator | None = None) -> torch.Tensor:
+    """Actions ``(B, N)`` long: argmax of the logits, or samples drawn with ``generator``."""
+    logits = actor(obs, team, adjacency)
+    return logits.argmax(-1) if greedy else sample_actions(logits, generator)

@@ -1,0 +1,78 @@
+"""Everything a training run holds (env, resampler, actor, critic, target critic, optimiser,
+generator), built identically from (config, seed), and the device and settings checks."""
+
+from __future__ import annotations
+
+import copy
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from capcli.envs import make_env
+from capcli.envs.api import Env
+from capcli.envs.teams import TeamResampler
+from capcli.orchestration.schema import AlgoConfig, TrainConfig
+from capcli.policies import get_arch, make_actor, make_critic
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but CUDA is not available here; use device=cpu or device=auto")
+    return device
+
+
+def check_algo(algo: AlgoConfig) -> None:
+    positive = ["num_envs", "num_steps", "update_epochs", "num_minibatches", "checkpoint_every", "nstep",
+                "target_update_every", "resample_every", "log_every"]
+    bad = [f"{name}={getattr(algo, name)!r}" for name in positive if not (isinstance(getattr(algo, name), int) and getattr(algo, name) >= 1)]
+    if bad:
+        raise ValueError(f"algo settings must be integers >= 1: {', '.join(bad)}")
+    if algo.num_minibatches > algo.num_envs * algo.num_steps:
+        raise ValueError(f"algo.num_minibatches={algo.num_minibatches} exceeds the rollout's num_envs x num_steps "
+                         f"= {algo.num_envs * algo.num_steps} rows")
+    if algo.advantage not in ("gae", "nstep"):
+        raise ValueError(f"algo.advantage must be 'gae' or 'nstep', got {algo.advantage!r}")
+
+
+@dataclass
+class Parts:
+    """Everything a training run holds; built identically from (config, seed)."""
+
+    env: Env
+    resampler: TeamResampler
+    actor: nn.Module
+    critic: nn.Module
+    target_critic: nn.Module
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    """Action sampling and minibatch shuffling (checkpointed)."""
+    device: torch.device
+
+
+def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
+    get_arch(cfg.arch.name)  # bad settings fail before anything is built
+    check_algo(cfg.algo)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    algo = cfg.algo
+    env = make_env(cfg.env.name, algo.num_envs, cfg.env.team_size, variant=cfg.env.variant, seed=cfg.seed,
+                   device=str(device), comm_radius=cfg.env.comm_radius, safety=cfg.env.safety)
+    resampler = TeamResampler(cfg.env.name, algo.num_envs, resample_every=algo.resample_every, seed=cfg.seed, device=str(device))
+    get_arch(cfg.arch.name).check_team(resampler.team)
+    actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden).to(device)
+    critic = make_critic(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.env.team_size, cfg.arch.hidden).to(device)
+    target_critic = copy.deepcopy(critic).requires_grad_(False)
+    # Two groups so the gradient norm is clipped per network (as separate actor and critic
+    # optimisers would): large early value errors must not shrink the policy's step.
+    groups = [{"params": list(actor.parameters())}, {"params": list(critic.parameters())}]
+    # The fused kernel: one pass per tensor instead of ~10 ops (deterministic; same Adam, rounding aside).
+    optimizer = torch.optim.Adam(groups, lr=algo.learning_rate, eps=algo.adam_eps, fused=device.type in ("cpu", "cuda"))
+    generator = torch.Generator(device=device).manual_seed(cfg.seed)
+    return Parts(env, resampler, actor, critic, target_critic, optimizer, generator, device)

@@ -1,0 +1,165 @@
+"""Shared-parameter PPO with a centralised critic (CTDE, MAPPO-style), CleanRL style: the loop.
+
+One actor is shared by every robot and sees only what its architecture allows (own obs plus
+id or capability, plus messages for GNNs); the critic sees every robot's actor input and is
+used in training only. Reads top to bottom: advantages -> update -> ``train``. The parts live
+in ``capcli.ppo.parts``, the rollout loop and buffers in ``capcli.ppo.rollout``, the pure math
+(GAE, n-step, losses) in ``capcli.ppo.functional``, checkpoints in ``capcli.ppo.checkpoint``
+and the log in ``capcli.ppo.logger``.
+
+Shapes: rollout buffers are ``(T, B, N, ...)`` (steps, envs, robots); the update flattens
+``(T, B)`` into rows so a minibatch always holds whole teams (GNN actors need them).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import nn
+
+from capcli.orchestration.schema import AlgoConfig, TrainConfig
+from capcli.ppo import checkpoint as ckpt
+from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, gae, normalise, nstep_returns, value_loss
+from capcli.ppo.logger import log, make_logger
+from capcli.ppo.parts import Parts, build_parts, resolve_device
+from capcli.ppo.rollout import EpisodeStats, Rollout, collect
+from capcli.store.runs import RunDir
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    updates: int
+    ep_return_mean: float
+    """Mean team return of the episodes finished in the last rollout that finished any."""
+    wall_s: float
+    resumed: bool
+
+
+@torch.no_grad()
+def advantages(parts: Parts, buf: Rollout, algo: AlgoConfig, inputs: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(values, advantages, returns), each ``(T, B, N)``: one value per robot, team reward shared.
+
+    ``inputs``: the actor inputs of ``buf.obs`` flattened to rows, if the caller has built them.
+    """
+    T, B, N = buf.actions.shape
+    team = buf.team()
+    if inputs is None:
+        inputs = parts.actor.inputs(buf.obs.flatten(0, 1), team)
+    values = parts.critic.forward_inputs(inputs).view(T, B, N)
+    bootstrap = parts.target_critic if algo.advantage == "nstep" else parts.critic
+    next_values = bootstrap(buf.next_obs.flatten(0, 1), team).view(T, B, N)
+    if algo.advantage == "gae":
+        adv, returns = gae(buf.rewards, values, next_values, buf.terminated, buf.done, algo.gamma, algo.gae_lambda)
+    elif algo.advantage == "nstep":
+        returns = nstep_returns(buf.rewards, next_values, buf.terminated, buf.done, algo.gamma, algo.nstep)
+        adv = returns - values
+    else:
+        raise ValueError(f"algo.advantage must be 'gae' or 'nstep', got {algo.advantage!r}")
+    return values, adv, returns
+
+
+def update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> dict[str, float]:
+    """``algo.update_epochs`` passes of clipped PPO over minibatches of whole (step, env) rows."""
+    rows = buf.actions.shape[0] * buf.actions.shape[1]
+    # Everything a minibatch reads is built once per update as contiguous (rows, ...) tensors,
+    # so a minibatch is a few index_selects: the actor inputs (shared with the critic), the
+    # adjacency as float, and the per-robot floats packed into one tensor.
+    inputs = parts.actor.inputs(buf.obs.flatten(0, 1), buf.team())
+    values, adv, returns = (x.flatten(0, 1) for x in advantages(parts, buf, algo, inputs))
+    adjacency = buf.adjacency.flatten(0, 1).to(inputs.dtype)
+    actions = buf.actions.flatten(0, 1)
+    per_robot = torch.stack([buf.logprobs.flatten(0, 1), adv, returns, values], dim=-1)  # (rows, N, 4)
+    groups = [group["params"] for group in parts.optimizer.param_groups]
+    mb_size = math.ceil(rows / algo.num_minibatches)
+    totals = torch.zeros(7, device=parts.device)
+    n = 0
+    for _ in range(algo.update_epochs):
+        order = torch.randperm(rows, generator=parts.generator, device=parts.device)
+        for mb in order.split(mb_size):
+            mb_inputs = inputs.index_select(0, mb)
+            mb_old_logprobs, mb_adv, mb_returns, mb_values = per_robot.index_select(0, mb).unbind(-1)
+            logits = parts.actor.forward_inputs(mb_inputs, adjacency.index_select(0, mb))
+            logprob, entropy = categorical_logprob_entropy(logits, actions.index_select(0, mb))
+            mb_adv = normalise(mb_adv) if algo.norm_adv else mb_adv
+            pg = clipped_policy_loss(logprob, mb_old_logprobs, mb_adv, algo.clip_coef)
+            new_values = parts.critic.forward_inputs(mb_inputs)
+            v_loss = value_loss(new_values, mb_values, mb_returns, algo.clip_coef if algo.clip_vloss else None)
+            ent = entropy.mean()
+            loss = pg.loss - algo.ent_coef * ent + algo.vf_coef * v_loss
+            parts.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            actor_norm, critic_norm = (nn.utils.clip_grad_norm_(params, algo.max_grad_norm) for params in groups)
+            parts.optimizer.step()
+            totals += torch.stack([pg.loss.detach(), v_loss.detach(), ent.detach(), pg.approx_kl, pg.clip_fraction,
+                                   actor_norm.detach(), critic_norm.detach()])
+            n += 1
+    names = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "actor_grad_norm", "critic_grad_norm")
+    out = dict(zip(names, (totals / n).tolist()))
+    var_y = returns.var()
+    out["explained_variance"] = float(1.0 - (returns - values).var() / var_y) if var_y > 0 else float("nan")
+    return out
+
+
+def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | None = None) -> TrainResult:
+    """Train (or resume from ``run.latest_checkpoint``) until ``cfg.algo.total_steps`` env steps.
+
+    Writes only inside the run folder: ``run.latest_checkpoint`` (every ``checkpoint_every`` env
+    steps and at the end), ``run.final_checkpoint`` (at the end), ``run.train_dir`` (progress.csv
+    and TensorBoard events).
+    """
+    start = time.perf_counter()
+    algo = cfg.algo
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    device = resolve_device(cfg.device)
+    parts = build_parts(cfg, device)
+    env = parts.env
+    stats = EpisodeStats(algo.num_envs, env.metric_names, device)
+    resumed = run.latest_checkpoint.exists()
+    if resumed:
+        obs, steps, updates = ckpt.restore(ckpt.load(run.latest_checkpoint, device), parts, cfg, stats)
+    else:
+        obs, steps, updates = env.reset(parts.resampler.team), 0, 0
+    logger = make_logger(run.train_dir, algo.log_stdout, resume_step=steps if resumed else None)
+    buf = Rollout.allocate(algo.num_steps, algo.num_envs, cfg.env.team_size, env.obs_dim, env.cap_dim, device)
+    steps_per_update = algo.num_steps * algo.num_envs
+    session_steps, session_start = 0, time.perf_counter()
+    try:
+        while steps < algo.total_steps:
+            if algo.anneal_lr:
+                for group in parts.optimizer.param_groups:
+                    group["lr"] = algo.learning_rate * (1.0 - steps / algo.total_steps)
+            t0 = time.perf_counter()
+            obs = collect(parts, buf, obs, stats)
+            t1 = time.perf_counter()
+            losses = update(parts, buf, algo)
+            t2 = time.perf_counter()
+            steps += steps_per_update
+            updates += 1
+            session_steps += steps_per_update
+            if algo.advantage == "nstep" and updates % algo.target_update_every == 0:
+                parts.target_critic.load_state_dict(parts.critic.state_dict())
+            episodes = stats.read()
+            sps = session_steps / (time.perf_counter() - session_start)
+            if updates % algo.log_every == 0:
+                timing = {"total_timesteps": steps, "updates": updates, "sps": sps, "rollout_s": t1 - t0,
+                          "update_s": t2 - t1}
+                losses["learning_rate"] = parts.optimizer.param_groups[0]["lr"]
+                log(logger, timing, episodes, losses)
+            if steps // algo.checkpoint_every > (steps - steps_per_update) // algo.checkpoint_every:
+                ckpt.save(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates), run.latest_checkpoint)
+            if on_progress is not None:
+                on_progress({"steps": steps, "total_steps": algo.total_steps, "sps": sps,
+                             "ep_return_mean": episodes.get("return", float("nan")), "updates": updates})
+        final = ckpt.checkpoint(parts, cfg, obs, stats, steps, updates)
+        ckpt.save(final, run.latest_checkpoint)
+        ckpt.save(final, run.final_checkpoint)
+    finally:
+        logger.close()
+    return TrainResult(steps, updates, stats.last.get("return", float("nan")), time.perf_counter() - start, resumed)
