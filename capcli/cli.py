@@ -39,7 +39,9 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
 ) -> None:
     """capcli: experiment orchestration with a result store."""
 
@@ -75,7 +77,11 @@ def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]:
 @app.command(context_settings={"allow_extra_args": False})
 @user_errors
 def train(
-    overrides: Optional[list[str]] = typer.Argument(None, help="Hydra overrides, e.g. env=hsn,hmt arch=ca_mlp,ca_cc_gnn seed=0,1,2 experiment=smoke hydra/launcher=joblib"),
+    overrides: Optional[list[str]] = typer.Argument(
+        None,
+        help="Hydra overrides, e.g. env=hsn,hmt arch=ca_mlp,ca_cc_gnn seed=0,1,2 experiment=smoke "
+        "hydra/launcher=joblib",
+    ),
     multirun: bool = typer.Option(False, "--multirun", "-m", help="Run every combination (implied by a comma list)."),
     force: bool = typer.Option(False, "--force", help="Retrain runs that are done, failed or corrupt from scratch."),
     cfg: Optional[str] = typer.Option(None, "--cfg", help="Print the composed config (job, hydra or all) and exit."),
@@ -105,7 +111,9 @@ def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the r
 def bench_env(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
     seconds: float = typer.Option(1.0, help="Approximate time per measurement."),
-    batch_sizes: Optional[str] = typer.Option(None, "--batch-sizes", help="Batch sizes, e.g. 1,64 (default 1,64,1024,8192)."),
+    batch_sizes: Optional[str] = typer.Option(
+        None, "--batch-sizes", help="Batch sizes, e.g. 1,64 (default 1,64,1024,8192)."
+    ),
 ) -> None:
     """Env steps per second with random actions, per env and batch size."""
     from capcli.bench.env import BATCH_SIZES, run_env_bench
@@ -119,7 +127,9 @@ def bench_env(
 def bench_train(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
     updates: int = typer.Option(3, help="PPO updates measured per architecture."),
-    overrides: Optional[list[str]] = typer.Argument(None, help="Hydra overrides of the benchmarked config, e.g. algo.num_envs=256"),
+    overrides: Optional[list[str]] = typer.Argument(
+        None, help="Hydra overrides of the benchmarked config, e.g. algo.num_envs=256"
+    ),
 ) -> None:
     """Training throughput per env and architecture: end to end, rollout, update, compute bound."""
     from capcli.bench.train import run_train_bench
@@ -177,7 +187,9 @@ def replay(
 @user_errors
 def store_repair(
     file: Path = typer.Argument(..., help="A truncated .mcap episode file."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the salvaged file (default: FILE with .repaired.mcap)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", help="Where to write the salvaged file (default: FILE with .repaired.mcap)."
+    ),
 ) -> None:
     """Salvage the complete episodes of a truncated episode file into a new, valid file."""
     from capcli.store.episodes import repair
@@ -193,7 +205,9 @@ def store_repair(
 @user_errors
 def report(
     store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
-    experiment: Optional[str] = typer.Option(None, "--experiment", help="Experiment to report (default: the only one, or 'default')."),
+    experiment: Optional[str] = typer.Option(
+        None, "--experiment", help="Experiment to report (default: the only one, or 'default')."
+    ),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default STORE/<experiment>/report)."),
 ) -> None:
     """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store."""

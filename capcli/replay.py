@@ -36,7 +36,9 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
     meta = read_metadata(path)
     summary = next((s for s in read_summaries(path) if s["episode_index"] == episode), None)
     if summary is None:
-        raise UserError(f"{path}: no episode {episode} (episodes are numbered 0..{int(meta.get('num_episodes', 1)) - 1})")
+        raise UserError(
+            f"{path}: no episode {episode} (episodes are numbered 0..{int(meta.get('num_episodes', 1)) - 1})"
+        )
     steps = list(iter_steps(path, episode))
     if len(steps) != summary["steps"] + 1:
         raise UserError(f"{path}: episode {episode} has no per-step record (written without /state)")

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from capcli.envs import CAP_DIMS, ENV_NAMES, OBS_DIMS, Team, make_env
+from capcli.envs import ENV_NAMES, Team, make_env
 from capcli.envs.teams import sample_split
 
 ENVS = list(ENV_NAMES)
@@ -26,7 +26,7 @@ def _rollout(env, actions):
 def test_contract_attributes(name):
     env = make_env(name, 3, 4)
     assert env.name == name and env.num_envs == 3 and env.team_size == 4
-    assert env.obs_dim == OBS_DIMS[name] and env.cap_dim == CAP_DIMS[name]
+    assert (env.obs_dim, env.cap_dim) == {"hsn": (2, 1), "hmt": (16, 2)}[name]
     assert env.max_steps == {"hsn": 81, "hmt": 100}[name]
     assert env.observe().shape == (3, 4, env.obs_dim)
     assert env.positions.shape == env.velocities.shape == (3, 4, 2)

@@ -52,7 +52,9 @@ def _write(path: Path, batches: int = 3, per_batch: int = 20, scenes: bool = Tru
     with EpisodeWriter(path, META, step_seconds=0.1) as writer:
         for b in range(batches):
             batch = [_episode(rng, b * per_batch + i) for i in range(per_batch)]
-            writer.write_batch([s for s, _ in batch], [st for _, st in batch], [scenes and i % 2 == 0 for i in range(per_batch)])
+            writer.write_batch(
+                [s for s, _ in batch], [st for _, st in batch], [scenes and i % 2 == 0 for i in range(per_batch)]
+            )
             episodes += batch
     return episodes
 
@@ -123,7 +125,9 @@ def test_scene_decodes_as_official_foxglove_scene_update(tmp_path: Path) -> None
     assert world.timestamp.ToNanoseconds() == message.log_time == robots.timestamp.ToNanoseconds()
     assert len(world.cylinders) == 3  # lumber depot, concrete depot, site
     assert len(robots.spheres) == 3
-    np.testing.assert_allclose([s.pose.position.x for s in robots.spheres], episodes[0][1].positions[3, :, 0], atol=1e-4)
+    np.testing.assert_allclose(
+        [s.pose.position.x for s in robots.spheres], episodes[0][1].positions[3, :, 0], atol=1e-4
+    )
 
 
 def test_hsn_scene_has_sensing_discs_of_diameter_two_radii(tmp_path: Path) -> None:
@@ -137,7 +141,9 @@ def test_hsn_scene_has_sensing_discs_of_diameter_two_radii(tmp_path: Path) -> No
              "rewards": np.zeros(1), "loads": np.zeros((2, 2, 0))}
     write_episode_file(path, {**META, "env": "hsn"}, [summary], [steps], scenes="all")
     with open(path, "rb") as f:
-        update = next(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/scene"])).decoded_message
+        update = next(
+            make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/scene"])
+        ).decoded_message
     robots = update.entities[1]
     assert [c.size.x for c in robots.cylinders] == pytest.approx([0.4, 0.9])
 
@@ -201,7 +207,14 @@ def test_repair_of_nothing_and_missing_files(tmp_path: Path) -> None:
 
 def test_read_episodes_of_several_files_and_of_none(tmp_path: Path) -> None:
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
-    summary = {"team_index": 0, "team_size": 3, "capabilities": [[0.5, 0.5]] * 3, "ids": [0, 1, 2], "return": 1.5, "steps": 4}
+    summary = {
+        "team_index": 0,
+        "team_size": 3,
+        "capabilities": [[0.5, 0.5]] * 3,
+        "ids": [0, 1, 2],
+        "return": 1.5,
+        "steps": 4,
+    }
     write_episode_file(a, META, [summary, summary])
     write_episode_file(b, {**META, "arch": "id_mlp", "seed": 1}, [summary])
     df = read_episodes([a, b])
@@ -272,7 +285,11 @@ def test_arrow_decoding_keeps_values_exact_and_types_consistent(tmp_path: Path) 
     a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
     # a: integer returns, 2-D capabilities, an ISO-date-like string (Arrow would read a timestamp);
     # b: float returns, NaN (not JSON to Arrow), 1-D capabilities; c: fields of nulls only.
-    write_episode_file(a, META, [{**base, "return": 1, "capabilities": [[0.5, 0.5]] * 2, "tag": t} for t in ("2023-01-02", "2023-01-03")])
+    write_episode_file(
+        a,
+        META,
+        [{**base, "return": 1, "capabilities": [[0.5, 0.5]] * 2, "tag": t} for t in ("2023-01-02", "2023-01-03")],
+    )
     write_episode_file(b, {**META, "seed": 4}, [
         {**base, "return": 0.1 + 0.2, "capabilities": [0.5, 0.5], "tag": "x"},
         {**base, "return": float("nan"), "capabilities": [0.25, 0.5], "tag": "y"},
@@ -284,6 +301,11 @@ def test_arrow_decoding_keeps_values_exact_and_types_consistent(tmp_path: Path) 
     assert df["tag"].tolist()[:4] == ["2023-01-02", "2023-01-03", "x", "y"] and df["tag"].isna().iloc[4]
     assert df["team_size"].dtype == np.int64 and list(df["seed"]) == [3, 3, 4, 4, 5]
     # nesting differs between files: JSON text in all of them, values intact
-    assert [json.loads(v) for v in df["capabilities"].iloc[:4]] == [[[0.5, 0.5]] * 2, [[0.5, 0.5]] * 2, [0.5, 0.5], [0.25, 0.5]]
+    assert [json.loads(v) for v in df["capabilities"].iloc[:4]] == [
+        [[0.5, 0.5]] * 2,
+        [[0.5, 0.5]] * 2,
+        [0.5, 0.5],
+        [0.25, 0.5],
+    ]
     assert df["capabilities"].isna().iloc[4]
     assert read_episodes([a])["capabilities"].tolist() == [[[0.5, 0.5]] * 2] * 2  # lists when they agree

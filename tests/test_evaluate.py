@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 from capcli.cli import app
 from capcli.errors import UserError
 from capcli.evaluation import EvalOptions, env_seed, evaluate_store
-from capcli.orchestration.schema import AlgoConfig, ArchConfig, EnvConfig, ExperimentConfig, TrainConfig
+from capcli.orchestration.config import compose
 from capcli.store.episodes import iter_steps, read_episodes, read_metadata, read_summaries
 from capcli.store.runs import RunDir, write_config
 
@@ -31,9 +31,8 @@ SMALL = dict(teams=3, episodes=2)
 def _train(root: Path, env: str, arch: str, seed: int = 0) -> RunDir:
     from capcli import ppo
 
-    cfg = TrainConfig(env=EnvConfig(name=env), arch=ArchConfig(name=arch, hidden=16),
-                      algo=AlgoConfig(total_steps=128, num_envs=4, num_steps=32, checkpoint_every=10**9),
-                      experiment=ExperimentConfig(name="t"), seed=seed)
+    cfg = compose([f"env={env}", f"arch={arch}", "arch.hidden=16", "algo.total_steps=128", "algo.num_envs=4",
+                   "algo.num_steps=32", f"algo.checkpoint_every={10**9}", "experiment.name=t", f"seed={seed}"])
     path = RunDir.of(root, "t", env, arch, seed).path
     result = ppo.train(cfg, RunDir(path))
     write_config(path, cfg)
@@ -130,7 +129,9 @@ def test_hmt_summaries_and_official_reader_counts(store: Path) -> None:
         assert int(0.5 * n) <= s["quota_lumber"] < int(2 * n) and int(0.5 * n) <= s["quota_concrete"] < int(2 * n)
         for key in ("quota_met_by_step", "lumber_remaining_by_step", "concrete_remaining_by_step"):
             assert len(s[key]) == 100
-        assert s["lumber_remaining_by_step"][s["steps"] - 1:] == [s["lumber_remaining_by_step"][-1]] * (101 - s["steps"])
+        assert s["lumber_remaining_by_step"][s["steps"] - 1 :] == [s["lumber_remaining_by_step"][-1]] * (
+            101 - s["steps"]
+        )
         assert s["steps_to_quota"] == (s["steps"] if s["quota_met"] else 100)
         assert s["quota_met"] == s["quota_met_by_step"][-1]
     with open(path, "rb") as f:
@@ -190,7 +191,21 @@ def test_large_teams_run_id_architectures(store: Path) -> None:
 
 
 def test_existing_file_kept_unless_force_and_cli_errors(store: Path) -> None:
-    args = ["evaluate", "--split", "train", "--store", str(store), "--env", "hsn", "--arch", "ca_gnn", "--teams", "2", "--episodes", "1"]
+    args = [
+        "evaluate",
+        "--split",
+        "train",
+        "--store",
+        str(store),
+        "--env",
+        "hsn",
+        "--arch",
+        "ca_gnn",
+        "--teams",
+        "2",
+        "--episodes",
+        "1",
+    ]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     path = RunDir.of(store, "t", "hsn", "ca_gnn", 0).eval_path("train")
@@ -230,7 +245,9 @@ def test_killed_evaluation_leaves_no_final_file(store: Path) -> None:
     run = RunDir.of(store, "t", "hmt", "ca_cc_gnn", 0)
     cmd = [sys.executable, "-m", "capcli", "evaluate", "--split", "new-teams", "--store", str(store), "--env", "hmt",
            "--teams", "60", "--episodes", "10", "--scene", "all"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and proc.poll() is None:
@@ -256,7 +273,9 @@ def test_truncated_file_reported_by_name_and_repaired_via_cli(store: Path) -> No
     with pytest.raises(UserError) as err:
         read_episodes([path])
     assert str(path) in str(err.value) and "capcli store repair" in str(err.value)
-    shown = runner.invoke(app, ["replay", str(path.parent.parent), "--split", "new-teams", "--out", str(path.parent / "x.png")])
+    shown = runner.invoke(
+        app, ["replay", str(path.parent.parent), "--split", "new-teams", "--out", str(path.parent / "x.png")]
+    )
     assert shown.exit_code == 2 and "truncated" in shown.output and "new-teams.mcap" in shown.output.replace("\n", "")
     fixed = runner.invoke(app, ["store", "repair", str(path)])
     assert fixed.exit_code == 0, fixed.output

@@ -10,7 +10,8 @@ import torch
 
 from capcli.envs import make_env
 from capcli.envs.teams import training_teams
-from capcli.orchestration.schema import AlgoConfig, TrainConfig
+from capcli.orchestration.config import compose
+from capcli.orchestration.schema import TrainConfig
 from capcli.policies import act, load_actor
 from capcli.ppo import train
 from capcli.ppo.functional import clipped_policy_loss
@@ -23,10 +24,7 @@ def tiny(env: str = "hsn", arch: str = "ca_cc_gnn", **algo) -> TrainConfig:
     base = dict(total_steps=6 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=2, update_epochs=2,
                 checkpoint_every=2 * 8 * 16)
     base.update(algo)
-    cfg = TrainConfig()
-    cfg.env.name, cfg.arch.name, cfg.seed = env, arch, 3
-    cfg.algo = AlgoConfig(**base)
-    return cfg
+    return compose([f"env={env}", f"arch={arch}", "seed=3", *(f"algo.{k}={v}" for k, v in base.items())])
 
 
 def load(path: Path) -> dict:
@@ -187,6 +185,7 @@ def team_return(actor, env_name: str, episodes: int = 4, seed: int = 99) -> floa
     return float(total.mean())
 
 
+@pytest.mark.slow
 def test_ca_cc_gnn_learns_hsn(tmp_path):
     cfg = tiny(total_steps=100_000, num_envs=64, num_steps=81, num_minibatches=4, update_epochs=4,
                checkpoint_every=10**9)

@@ -10,10 +10,10 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from capcli.cli import app
+from capcli.envs.world import world_geometry
 from capcli.errors import UserError
 from capcli.replay import replay_episode
 from capcli.store.episodes import write_episode_file
-from capcli.envs.world import world_geometry
 from capcli.store.episodes.scene import LOAD_COLOURS
 
 runner = CliRunner()
@@ -30,8 +30,19 @@ def _hmt_run(tmp_path: Path, carrying: bool, length: int = 6) -> Path:
     loads[-1, 0] = (0.7, 0.0) if carrying else (0.0, 0.0)  # robot 0 ends carrying lumber
     steps = {"positions": positions, "velocities": np.zeros_like(positions), "actions": np.full((length, n), 2),
              "rewards": np.full(length, -0.01), "loads": loads}
-    summary = {"split": "new-robots", "team_index": 0, "team_size": n, "episode": 0, "capabilities": [[0.7, 0.3], [0.0, 1.0]],
-               "ids": [-1, -1], "return": -0.06, "steps": length, "quota_met": False, "quota_lumber": 2, "quota_concrete": 3}
+    summary = {
+        "split": "new-robots",
+        "team_index": 0,
+        "team_size": n,
+        "episode": 0,
+        "capabilities": [[0.7, 0.3], [0.0, 1.0]],
+        "ids": [-1, -1],
+        "return": -0.06,
+        "steps": length,
+        "quota_met": False,
+        "quota_lumber": 2,
+        "quota_concrete": 3,
+    }
     meta = {"env": "hmt", "arch": "ca_gnn", "seed": 0, "split": "new-robots", "experiment": "t",
             "world": world_geometry("hmt"), "num_episodes": 1}
     write_episode_file(run_dir / "eval" / "new-robots.mcap", meta, [summary], [steps], step_seconds=0.1)
@@ -66,8 +77,19 @@ def test_hsn_png_draws_sensing_discs(tmp_path: Path) -> None:
     positions = np.tile(np.array([[-0.8, 0.0], [0.8, 0.0]]), (3, 1, 1))
     steps = {"positions": positions, "velocities": np.zeros_like(positions), "actions": np.zeros((2, 2), int),
              "rewards": np.zeros(2), "loads": np.zeros((3, 2, 0))}
-    summaries = [{"team_index": 0, "team_size": 2, "capabilities": [[r], [0.3]], "ids": [0, 1], "return": 0.0, "steps": 2,
-                  "overlap": 0.0, "connected_final": False} for r in (0.2, 0.6)]
+    summaries = [
+        {
+            "team_index": 0,
+            "team_size": 2,
+            "capabilities": [[r], [0.3]],
+            "ids": [0, 1],
+            "return": 0.0,
+            "steps": 2,
+            "overlap": 0.0,
+            "connected_final": False,
+        }
+        for r in (0.2, 0.6)
+    ]
     write_episode_file(run_dir / "eval/train.mcap", {"env": "hsn", "seed": 0}, summaries, [steps, steps])
     small = replay_episode(run_dir, "train", 0, tmp_path / "small.png")
     large = replay_episode(run_dir, "train", 1, tmp_path / "large.png")
@@ -84,5 +106,7 @@ def test_replay_errors_say_what_to_do(tmp_path: Path) -> None:
         replay_episode(run_dir, "new-teams", 0, tmp_path / "x.png")
     with pytest.raises(UserError, match="no episode 3"):
         replay_episode(run_dir, "new-robots", 3, tmp_path / "x.png")
-    result = runner.invoke(app, ["replay", str(tmp_path / "nowhere"), "--split", "train", "--out", str(tmp_path / "x.png")])
+    result = runner.invoke(
+        app, ["replay", str(tmp_path / "nowhere"), "--split", "train", "--out", str(tmp_path / "x.png")]
+    )
     assert result.exit_code == 2 and "capcli evaluate --split train" in result.output

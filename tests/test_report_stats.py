@@ -24,7 +24,7 @@ def _episodes(seed_returns: dict[int, list[float]], arch: str = "ca_mlp", env: s
 def test_summary_values_by_hand():
     # Seed means 1, 2, 3, 10 (each seed: two episodes around its mean).
     ep = _episodes({0: [0.0, 2.0], 1: [2.0, 2.0], 2: [1.0, 5.0], 3: [9.0, 11.0]})
-    summary = stats.summarize(stats.seed_scores(ep), stats.episode_spread(ep)).set_index("metric")
+    summary = stats.summarise(stats.seed_scores(ep), stats.episode_spread(ep)).set_index("metric")
     r = summary.loc["return"]
     assert r["n_seeds"] == 4 and r["n_episodes"] == 8
     assert r["mean"] == pytest.approx(4.0)
@@ -42,7 +42,7 @@ def test_summary_values_by_hand():
 
 def test_one_seed_gives_nan_ci_not_an_error():
     ep = _episodes({0: [1.0, 3.0]})
-    r = stats.summarize(stats.seed_scores(ep)).set_index("metric").loc["return"]
+    r = stats.summarise(stats.seed_scores(ep)).set_index("metric").loc["return"]
     assert r["mean"] == pytest.approx(2.0) and r["n_seeds"] == 1
     assert np.isnan(r["ci_low"]) and np.isnan(r["ci_high"]) and np.isnan(r["std"])
 
@@ -106,7 +106,7 @@ def test_series_matrix_reads_arrow_lists_and_skips_nulls():
 
 def test_summary_of_a_synthetic_sweep_is_complete():
     ep = synth_frame(seeds=3, teams=2, episodes=2, envs=("hsn",), archs=("id_mlp", "ca_mlp"))
-    summary = stats.summarize(stats.seed_scores(ep))
+    summary = stats.summarise(stats.seed_scores(ep))
     # ID archs skip new-robots; every other env x split x size x arch has every HSN metric.
     groups = summary.groupby(["split", "team_size", "arch"]).size()
     assert ("new-robots", 3, "id_mlp") not in groups.index

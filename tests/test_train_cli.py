@@ -39,7 +39,10 @@ def assert_complete(run: RunDir) -> None:
     assert record["steps"] >= 1024 and record["torch"] and record["git_rev"]
 
 
-def test_single_run_creates_a_complete_run(store):
+def test_single_run_creates_a_complete_run(store, tmp_path, monkeypatch):
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)  # where Hydra would put outputs/ or multirun/ if it escaped the store
     result = train(store)
     assert result.exit_code == 0, result.output
     (run,) = find_runs(store)
@@ -47,7 +50,7 @@ def test_single_run_creates_a_complete_run(store):
     assert_complete(run)
     assert "done" in result.output
     # nothing of the run lands outside the store
-    assert not Path("outputs").exists() and not Path("multirun").exists()
+    assert not (cwd / "outputs").exists() and not (cwd / "multirun").exists() and not any(cwd.iterdir())
 
 
 def test_sweep_creates_every_combination_and_rerun_skips(store):
@@ -59,12 +62,13 @@ def test_sweep_creates_every_combination_and_rerun_skips(store):
     for run in runs:
         assert_complete(run)
     before = {r.name: r.final_checkpoint.stat().st_mtime_ns for r in runs}
-    started = time.perf_counter()
+    logs = {r.name: (r.progress_csv.stat().st_mtime_ns, r.progress_csv.read_bytes()) for r in runs}
     again = train(store, "env=hsn,hmt", "arch=ca_mlp,id_gnn")
     assert again.exit_code == 0, again.output
     assert again.output.count("│ skipped") == 4
-    assert time.perf_counter() - started < 20
+    # no training happened: no checkpoint rewritten, no log row added
     assert {r.name: r.final_checkpoint.stat().st_mtime_ns for r in runs} == before
+    assert {r.name: (r.progress_csv.stat().st_mtime_ns, r.progress_csv.read_bytes()) for r in runs} == logs
 
 
 def test_force_retrains(store):
@@ -126,16 +130,19 @@ def test_cfg_prints_the_resolved_job_config():
     assert bad.exit_code == 2 and "job, hydra or all" in bad.output
 
 
-def test_store_that_is_a_file_or_unwritable(tmp_path):
+def test_store_that_is_a_file(tmp_path):
     file_store = tmp_path / "afile"
     file_store.write_text("x")
     result = runner.invoke(app, ["train", *SMOKE, f"store.root={file_store}"])
     assert result.exit_code == 2 and "is a file" in result.output and "Traceback" not in result.output
-    if os.geteuid() != 0:  # root can write anywhere
-        locked = tmp_path / "ro"
-        locked.mkdir(mode=0o500)
-        result = runner.invoke(app, ["train", *SMOKE, f"store.root={locked}"])
-        assert result.exit_code == 2 and "not writable" in result.output
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write into a mode-0500 folder: no unwritable store to test")
+def test_store_that_is_unwritable(tmp_path):
+    locked = tmp_path / "ro"
+    locked.mkdir(mode=0o500)
+    result = runner.invoke(app, ["train", *SMOKE, f"store.root={locked}"])
+    assert result.exit_code == 2 and "not writable" in result.output
 
 
 def test_corrupt_run_json_is_reported_not_retrained(store):
@@ -189,6 +196,7 @@ def _cli(*args: str, **kw) -> subprocess.Popen:
 KILL_BUDGET = ["algo.total_steps=8192", "algo.checkpoint_every=1024"]
 
 
+@pytest.mark.slow
 def test_sigkill_then_rerun_matches_uninterrupted(tmp_path):
     ref_store, kill_store = tmp_path / "ref", tmp_path / "kill"
     ref = _cli("train", *SMOKE, *KILL_BUDGET, f"store.root={ref_store}")
@@ -213,6 +221,7 @@ def test_sigkill_then_rerun_matches_uninterrupted(tmp_path):
     assert all(torch.equal(want[k], got[k]) for k in want)
 
 
+@pytest.mark.slow
 def test_concurrent_trains_on_one_run_do_not_corrupt_it(tmp_path):
     store = tmp_path / "s"
     procs = [_cli("train", *SMOKE, "algo.total_steps=4096", f"store.root={store}") for _ in range(2)]
@@ -226,6 +235,7 @@ def test_concurrent_trains_on_one_run_do_not_corrupt_it(tmp_path):
     assert ("being trained by" in joined and codes == [0, 1]) or (joined.count("│ skipped") == 1 and codes == [0, 0])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_launchers_run_a_two_job_sweep(tmp_path, launcher):
     store = tmp_path / "s"

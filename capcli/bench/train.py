@@ -13,16 +13,16 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Sequence
 
 import torch
 
 from capcli.envs.api import Team
 from capcli.errors import UserError
-from capcli.policies import ARCHS
 from capcli.orchestration.config import compose
 from capcli.orchestration.schema import AlgoConfig
+from capcli.policies import ARCHS
 from capcli.ppo import Parts, build_parts, update
 from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, value_loss
 from capcli.ppo.rollout import EpisodeStats, Rollout, collect
@@ -87,7 +87,9 @@ def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = ()) 
     algo = cfg.algo
     device = torch.device("cpu")
     parts = build_parts(cfg, device)
-    buf = Rollout.allocate(algo.num_steps, algo.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device)
+    buf = Rollout.allocate(
+        algo.num_steps, algo.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device
+    )
     stats = EpisodeStats(algo.num_envs, parts.env.metric_names, device)
     obs = parts.env.reset(parts.resampler.team)
     obs = collect(parts, buf, obs, stats)  # warm-up: allocator, thread pool

@@ -8,18 +8,15 @@ from __future__ import annotations
 
 import torch
 
+from capcli import study
 from capcli.envs._base import OPTIONS, VARIANTS, check_options
 from capcli.envs.api import NUM_ACTIONS, POOL_SIZE, Env, StepResult, Team
 from capcli.envs.hmt import HMTEnv
 from capcli.envs.hsn import HSNEnv
 from capcli.envs.teams import DEFAULT_SIZES, SPLITS, TeamResampler, pool, sample_split, training_teams
 
-ENV_NAMES = ("hsn", "hmt")
+ENV_NAMES = study.ENVS
 _CLASSES = {"hsn": HSNEnv, "hmt": HMTEnv}
-CAP_DIMS = {name: cls.cap_dim for name, cls in _CLASSES.items()}
-OBS_DIMS = {name: cls.obs_dim for name, cls in _CLASSES.items()}
-MAX_STEPS = {name: cls.max_steps for name, cls in _CLASSES.items()}
-METRIC_NAMES = {name: cls.metric_names for name, cls in _CLASSES.items()}
 
 
 def make_env(
@@ -48,7 +45,7 @@ def make_env(
 
 
 __all__ = [
-    "CAP_DIMS", "DEFAULT_SIZES", "ENV_NAMES", "MAX_STEPS", "METRIC_NAMES", "NUM_ACTIONS", "OBS_DIMS", "OPTIONS",
+    "DEFAULT_SIZES", "ENV_NAMES", "NUM_ACTIONS", "OPTIONS",
     "POOL_SIZE", "SPLITS", "VARIANTS", "Env", "HMTEnv", "HSNEnv", "StepResult", "Team", "TeamResampler",
     "make_env", "pool", "sample_split", "training_teams",
 ]

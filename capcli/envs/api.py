@@ -34,22 +34,18 @@ class Team:
     def size(self) -> int:
         return self.capabilities.shape[1]
 
-    def to(self, device: torch.device | str) -> "Team":
+    def to(self, device: torch.device | str) -> Team:
         return Team(self.capabilities.to(device), self.ids.to(device))
 
-    def select(self, index: torch.Tensor | slice) -> "Team":
+    def select(self, index: torch.Tensor | slice) -> Team:
         return Team(self.capabilities[index], self.ids[index])
 
-    def repeat_interleave(self, repeats: int) -> "Team":
+    def repeat_interleave(self, repeats: int) -> Team:
         """Each team ``repeats`` times in a row (teams x episodes in one batch)."""
         return Team(
             self.capabilities.repeat_interleave(repeats, dim=0),
             self.ids.repeat_interleave(repeats, dim=0),
         )
-
-    @staticmethod
-    def cat(teams: list["Team"]) -> "Team":
-        return Team(torch.cat([t.capabilities for t in teams]), torch.cat([t.ids for t in teams]))
 
 
 @dataclass(frozen=True)

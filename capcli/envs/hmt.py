@@ -3,7 +3,7 @@
 Robots carry lumber and concrete from two depots to a construction site until both quotas
 are met. Capability c_i = (lumber capacity, concrete capacity), each in [0, 1].
 
-Modelling choices (DESIGN.md section 3):
+Modelling choices (docs/architecture.md, "Decisions and departures"):
 - MPE point mass: v <- 0.75 v + 0.5 u, p <- clip(p + 0.1 v, -1, 1) for both coordinates
   (the velocity is not zeroed at a wall).
 - Start: every robot at site + (U(-0.2, 0.2), U(-0.2, 0.2)), at rest (the paper: "a random
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import torch
 
+from capcli import study
 from capcli.envs import _rng
 from capcli.envs._base import BatchedEnv
 from capcli.envs.api import StepResult
@@ -44,7 +45,7 @@ START_SPREAD = 0.2
 DAMPING = 0.25
 DT = 0.1
 FORCE = 5.0
-MAX_STEPS = 100
+MAX_STEPS = study.EPISODE_STEPS["hmt"]
 PICKUP_REWARD = 0.25
 DROPOFF_REWARD = 0.75
 SURPLUS_PENALTY = 0.10
@@ -64,7 +65,7 @@ class HMTEnv(BatchedEnv):
 
     name = "hmt"
     obs_dim = 16
-    cap_dim = 2
+    cap_dim = study.CAP_DIMS["hmt"]
     max_steps = MAX_STEPS
     metric_names = ("lumber_remaining", "concrete_remaining", "quota_met", "surplus")
     cap_low, cap_high, cap_low_inclusive = 0.0, 1.0, True

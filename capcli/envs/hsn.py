@@ -3,7 +3,7 @@
 Robots with sensing radius c_i spread out so that their sensing discs touch but overlap
 little. Everything is batched over ``(envs, robots)``; no Python loop over envs or robots.
 
-Modelling choices (DESIGN.md section 3; the reference code drives unicycles):
+Modelling choices (docs/architecture.md, "Decisions and departures"; the reference code drives unicycles):
 - Single integrator. An action sets a goal 0.2 m away (clipped to the goal area); during
   the decision step (29 sub-steps of 0.033 s) the robot drives straight at the goal at
   0.15 m/s and stops once within 0.02 m of it. Straight-line motion at constant speed has a
@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import torch
 
+from capcli import study
 from capcli.envs import _pairs, _rng
 from capcli.envs._base import BatchedEnv
 from capcli.envs.api import StepResult
@@ -54,7 +55,7 @@ STOP_RADIUS = 0.02
 SAFETY_DISTANCE = 0.17
 COLLISION_DISTANCE = 0.135
 LATTICE = 0.3
-MAX_STEPS = 81
+MAX_STEPS = study.EPISODE_STEPS["hsn"]
 RADIUS_BOUNDS = (0.0, 1.0)
 """Sensing radii must lie in (0, 1] m (training robots use 0.2..0.6)."""
 
@@ -114,7 +115,7 @@ class HSNEnv(BatchedEnv):
 
     name = "hsn"
     obs_dim = 2
-    cap_dim = 1
+    cap_dim = study.CAP_DIMS["hsn"]
     max_steps = MAX_STEPS
     metric_names = ("overlap", "connected", "collisions", "boundary_violations", "violations")
     cap_low, cap_high, cap_low_inclusive = RADIUS_BOUNDS[0], RADIUS_BOUNDS[1], False

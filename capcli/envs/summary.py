@@ -6,7 +6,8 @@ Series are time-major ``(T, B)``; entries at ``t >= length[b]`` are not env b's 
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch

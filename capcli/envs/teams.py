@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 
+from capcli import study
 from capcli.envs import _rng
 from capcli.envs.api import POOL_SIZE, Team
 
@@ -37,15 +38,10 @@ POOLS: dict[str, torch.Tensor] = {
 }
 """Capabilities of the 20 pool robots ``(20, C)``, row = pool id."""
 
-NUM_TRAINING_TEAMS = 5
-TRAINING_TEAM_SIZE = 4
-SPLITS = ("train", "new-teams", "new-robots", "large-teams")
-DEFAULT_SIZES: dict[str, tuple[int, ...]] = {
-    "train": (4,),
-    "new-teams": (3, 4, 5),
-    "new-robots": (3, 4, 5),
-    "large-teams": (8, 10, 15),
-}
+NUM_TRAINING_TEAMS = study.NUM_TRAINING_TEAMS
+TRAINING_TEAM_SIZE = study.TRAINING_TEAM_SIZE
+SPLITS = study.SPLITS
+DEFAULT_SIZES: dict[str, tuple[int, ...]] = study.TEAM_SIZES
 NEW_ROBOT_RANGES = {"hsn": "radius ~ U(0.2, 0.6)", "hmt": "lumber ~ U(0, 1), concrete = 1 - lumber"}
 
 

@@ -1,4 +1,5 @@
-"""The store-level command, ``capcli evaluate --split S``: every finished run, zero-shot, on the split's teams -> ``eval/S.mcap``.
+"""The store-level command, ``capcli evaluate --split S``: every finished run, zero-shot, on the
+split's teams -> ``eval/S.mcap``.
 
 The teams come from ``teams.sample_split(env, split, size, n_teams, split_seed)`` and the envs'
 start states and quotas from a seed derived from (split seed, split, size) alone, so every
@@ -10,9 +11,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -175,9 +177,14 @@ def evaluate_store(options: EvalOptions) -> int:
 
     sizes = _check(options)
     console = stderr_console()
-    say = lambda text: console.print(f"[evaluate] {text}", highlight=False, markup=False)  # noqa: E731
+
+    def say(text: str) -> None:
+        console.print(f"[evaluate] {text}", highlight=False, markup=False)
+
     runs = find_runs(options.store, options.experiment, options.env, options.arch)
-    filters = " ".join(f"--{k} {v}" for k, v in (("experiment", options.experiment), ("env", options.env), ("arch", options.arch)) if v)
+    filters = " ".join(
+        f"--{k} {v}" for k, v in (("experiment", options.experiment), ("env", options.env), ("arch", options.arch)) if v
+    )
     if not runs:
         raise UserError(f"no runs in {options.store} {filters}".rstrip() + "; train some first with `capcli train`")
 
@@ -192,7 +199,11 @@ def evaluate_store(options: EvalOptions) -> int:
             outcomes.append(_kept(run.name, run.eval_path(options.split), say))
         else:
             todo.append(run)
-    if all(o.status == "skipped" for o in outcomes) and not todo and not any("ID architecture" in o.note for o in outcomes):
+    if (
+        all(o.status == "skipped" for o in outcomes)
+        and not todo
+        and not any("ID architecture" in o.note for o in outcomes)
+    ):
         raise UserError(f"no finished runs in {options.store} {filters}".rstrip() + "; finish them with `capcli train`")
 
     teams_by_env: dict[str, dict[int, Any]] = {}
@@ -202,7 +213,9 @@ def evaluate_store(options: EvalOptions) -> int:
         with _Bar(console, total=len(todo) * len(sizes)) as bar:
             for run in todo:
                 if run.env not in teams_by_env:
-                    teams_by_env[run.env] = sample_teams(run.env, options.split, sizes, options.teams, options.split_seed)
+                    teams_by_env[run.env] = sample_teams(
+                        run.env, options.split, sizes, options.teams, options.split_seed
+                    )
 
                 def on_size(size: int, mean_return: float, run: Any = run) -> None:
                     bar.advance(f"{run.name} size {size}: mean return {mean_return:.3f}")
@@ -226,7 +239,7 @@ class _Bar:
         self.console, self.total, self.done = console, total, 0
         self.progress: Any = None
 
-    def __enter__(self) -> "_Bar":
+    def __enter__(self) -> _Bar:
         if self.console.is_terminal and self.total:
             self.progress = progress_bar(self.console, "[bold]evaluate", "{task.description}")
             self.progress.start()
@@ -246,7 +259,16 @@ class _Bar:
 
 
 def _print_table(split: str, outcomes: list[Outcome]) -> None:
-    rows = [(o.run, split, o.status if not o.note else f"{o.status}: {o.note}", str(o.episodes or "-"), fmt(o.mean_return),
-             o.file) for o in sorted(outcomes, key=lambda o: o.run)]
+    rows = [
+        (
+            o.run,
+            split,
+            o.status if not o.note else f"{o.status}: {o.note}",
+            str(o.episodes or "-"),
+            fmt(o.mean_return),
+            o.file,
+        )
+        for o in sorted(outcomes, key=lambda o: o.run)
+    ]
     print_table(f"capcli evaluate --split {split}: {len(outcomes)} run(s)",
                 ("run", "split", "status", "episodes", "mean return", "file"), rows)

@@ -53,7 +53,9 @@ class Rollouts:
 
 
 @torch.no_grad()
-def rollout(env: Any, actor: nn.Module, team: Team, greedy: bool = True, generator: torch.Generator | None = None) -> Rollouts:
+def rollout(
+    env: Any, actor: nn.Module, team: Team, greedy: bool = True, generator: torch.Generator | None = None
+) -> Rollouts:
     """Reset ``env`` with ``team`` and step it until every env's episode has ended."""
     B, device = env.num_envs, env.device
     obs = env.reset(team)
@@ -83,10 +85,15 @@ def rollout(env: Any, actor: nn.Module, team: Team, greedy: bool = True, generat
     length = torch.where(running, len(rewards), length)  # only if an env never reports done
     # Everything to the CPU once: the summaries and the episode file are built there.
     return Rollouts(
-        length=length.cpu(), terminated=terminated.cpu(), rewards=torch.stack(rewards).float().cpu(),
+        length=length.cpu(),
+        terminated=terminated.cpu(),
+        rewards=torch.stack(rewards).float().cpu(),
         metrics={k: torch.stack(v).float().cpu() for k, v in metrics.items()},
-        positions=torch.stack(positions).cpu(), velocities=torch.stack(velocities).cpu(), loads=torch.stack(loads).cpu(),
-        actions=torch.stack(actions).cpu(), quotas=None if quotas is None else quotas.cpu(),
+        positions=torch.stack(positions).cpu(),
+        velocities=torch.stack(velocities).cpu(),
+        loads=torch.stack(loads).cpu(),
+        actions=torch.stack(actions).cpu(),
+        quotas=None if quotas is None else quotas.cpu(),
     )
 
 

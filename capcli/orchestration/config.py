@@ -6,8 +6,9 @@ The schema is registered in Hydra's ConfigStore as ``capcli_schema`` (the first 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
@@ -30,7 +31,9 @@ def conf_dir() -> Path:
     """The config tree: ``conf/`` beside the package (a source checkout or editable install)."""
     path = Path(__file__).resolve().parents[2] / "conf"
     if not (path / "config.yaml").is_file():
-        raise UserError(f"capcli's config tree was not found at {path}; install capcli from its source folder (pip install -e .)")
+        raise UserError(
+            f"capcli's config tree was not found at {path}; install capcli from its source folder (pip install -e .)"
+        )
     return path
 
 
@@ -68,7 +71,12 @@ def describe_config_error(err: BaseException) -> str:
     while seen is not None:
         for line in str(seen).splitlines():
             line = line.strip()
-            if not line or "$VALUE" in line or line.startswith("invalid literal") or line.startswith(("full_key", "object_type", "reference_type", "Config search path", "provider=")):
+            if (
+                not line
+                or "$VALUE" in line
+                or line.startswith("invalid literal")
+                or line.startswith(("full_key", "object_type", "reference_type", "Config search path", "provider="))
+            ):
                 continue
             if line.startswith("To append to your config use"):
                 line = "there is no such key."
@@ -78,5 +86,6 @@ def describe_config_error(err: BaseException) -> str:
     hints = "; ".join(f"{g}: {', '.join(group_options(g))}" for g in GROUPS)
     return (
         f"bad configuration: {' '.join(parts)}\n"
-        f"valid group options: {hints}. Keys and types: capcli/orchestration/schema.py; show the composed config with `capcli train --cfg job`."
+        f"valid group options: {hints}. Keys and types: capcli/orchestration/schema.py; "
+        "show the composed config with `capcli train --cfg job`."
     )

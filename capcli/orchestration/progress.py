@@ -24,7 +24,7 @@ class TrainProgress:
         self._task: Any = None
         self._last_line = 0.0
 
-    def __enter__(self) -> "TrainProgress":
+    def __enter__(self) -> TrainProgress:
         return self
 
     def _start_bar(self) -> None:
@@ -64,7 +64,14 @@ def print_sweep_table(outcomes: list[dict[str, Any]], missing: int = 0) -> None:
     rows = [(str(o.get("run", "?")), str(o.get("status", "?")), f"{int(o.get('steps') or 0):,}", fmt(o.get("return")),
              f"{float(o.get('wall_s') or 0):.1f}", str(o.get("error", ""))[:300])
             for o in sorted(outcomes, key=lambda o: o.get("run", ""))]
-    console = print_table(f"capcli train: {len(outcomes)} run(s)", ("run", "status", "steps", "return", "wall s", "error"),
-                          rows, min_width=100)
+    console = print_table(
+        f"capcli train: {len(outcomes)} run(s)",
+        ("run", "status", "steps", "return", "wall s", "error"),
+        rows,
+        min_width=100,
+    )
     if missing:
-        console.print(f"{missing} job(s) reported no result (crashed or killed before finishing); re-run the same command to resume them")
+        console.print(
+            f"{missing} job(s) reported no result (crashed or killed before finishing); "
+            "re-run the same command to resume them"
+        )

@@ -1,4 +1,6 @@
-"""Typed configuration: one dataclass per Hydra config group, mirroring ``conf/<group>/*.yaml``.
+"""Typed configuration: one dataclass per Hydra config group of ``conf/<group>/*.yaml``.
+
+The defaults live here, and only here: a group option's YAML holds only what it changes.
 
 Hydra validates every composed config against these (structured configs), so a typo or a wrong
 type fails at composition and names the key. ``TrainConfig`` is what ``ppo.train`` receives.
@@ -63,9 +65,9 @@ class AlgoConfig:
     gae_lambda: float = 0.95
     """GAE lambda."""
     nstep: int = 5
-    """n for 'nstep' returns."""
+    """n for 'nstep' returns (the paper's 5)."""
     target_update_every: int = 200
-    """PPO updates between hard copies of the critic into the target critic ('nstep' only)."""
+    """PPO updates between hard copies of the critic into the target critic ('nstep' only; the paper's 200)."""
     update_epochs: int = 4
     """Passes over each rollout."""
     num_minibatches: int = 4
@@ -85,7 +87,7 @@ class AlgoConfig:
     resample_every: int = 10
     """Episodes between training-team resamples, per env."""
     checkpoint_every: int = 200_000
-    """Env steps between checkpoints of latest.pt (taken at the first update past each multiple, plus one at the end)."""
+    """Env steps between checkpoints of latest.pt (at the first update past each multiple, plus one at the end)."""
     log_every: int = 1
     """Updates between log lines."""
     log_stdout: bool = False

@@ -13,19 +13,20 @@ import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from capcli.orchestration.config import compose, conf_dir, describe_config_error, to_train_config
 from capcli.errors import UserError
+from capcli.orchestration.config import compose, conf_dir, describe_config_error, to_train_config
 from capcli.orchestration.progress import TrainProgress
-from capcli.provenance import versions
 from capcli.orchestration.schema import TrainConfig
+from capcli.provenance import versions
 from capcli.store.atomic import atomic_write_json
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, write_config
 
@@ -173,7 +174,11 @@ def _validate(overrides: Sequence[str]) -> list[TrainConfig]:
     grid: list[list[str]] = [[]]
     for override in parsed:
         key = override.get_key_element()
-        values = list(override.sweep_string_iterator()) if override.is_sweep_override() else [override.get_value_element_as_str()]
+        values = (
+            list(override.sweep_string_iterator())
+            if override.is_sweep_override()
+            else [override.get_value_element_as_str()]
+        )
         grid = [job + [f"{key}={v}"] for job in grid for v in values]
     return [compose(job) for job in grid]
 
@@ -188,7 +193,9 @@ def _check_store(root: str) -> None:
         probe.write_text("")
         probe.unlink()
     except OSError as err:
-        raise UserError(f"store.root={root} is not writable ({err.strerror or err}); choose another with store.root=PATH") from None
+        raise UserError(
+            f"store.root={root} is not writable ({err.strerror or err}); choose another with store.root=PATH"
+        ) from None
 
 
 def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None) -> int:

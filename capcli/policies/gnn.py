@@ -1,4 +1,4 @@
-"""GNN actor: encoder, one graph convolution over the env's adjacency, head (DESIGN.md §4).
+"""GNN actor: encoder, one graph convolution over the env's adjacency, head (docs/architecture.md, "The rooms").
 
     e_i = ReLU(W_enc x_i)
     h_i = ReLU(sum_{j in N(i) and i} phi(e_j))      phi = Linear-ReLU-Linear

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from torch import nn
 
+from capcli import study
 from capcli.envs.api import Team
 from capcli.policies.critic import CentralCritic
 from capcli.policies.features import Extra, check_team
@@ -29,7 +30,7 @@ class ArchSpec:
 
     @property
     def uses_ids(self) -> bool:
-        return self.extra is Extra.ID
+        return study.uses_ids(self.name)
 
     @property
     def uses_capabilities(self) -> bool:
@@ -48,14 +49,29 @@ def _gnn(extra: Extra, extra_in_encoder: bool) -> ActorBuilder:
     return lambda obs_dim, cap_dim, hidden: GNNActor(obs_dim, cap_dim, extra, extra_in_encoder, hidden)
 
 
+def _extra(name: str) -> Extra:
+    """ID architectures (``capcli.study.ID_ARCHS``) append the pool id; the others the capability."""
+    return Extra.ID if study.uses_ids(name) else Extra.CAPABILITY
+
+
 ARCHS: dict[str, ArchSpec] = {
     spec.name: spec
     for spec in [
-        ArchSpec("id_mlp", Extra.ID, False, _mlp(Extra.ID), "ID(MLP): own obs + one-hot pool id"),
-        ArchSpec("id_gnn", Extra.ID, True, _gnn(Extra.ID, True), "ID(GNN): one-hot pool id communicated"),
-        ArchSpec("ca_mlp", Extra.CAPABILITY, False, _mlp(Extra.CAPABILITY), "CA(MLP): own obs + capability"),
-        ArchSpec("ca_gnn", Extra.CAPABILITY, True, _gnn(Extra.CAPABILITY, False), "CA(GNN): capability only at the head"),
-        ArchSpec("ca_cc_gnn", Extra.CAPABILITY, True, _gnn(Extra.CAPABILITY, True), "CA+CC(GNN): capability communicated"),
+        ArchSpec("id_mlp", _extra("id_mlp"), False, _mlp(_extra("id_mlp")), "ID(MLP): own obs + one-hot pool id"),
+        ArchSpec(
+            "id_gnn", _extra("id_gnn"), True, _gnn(_extra("id_gnn"), True), "ID(GNN): one-hot pool id communicated"
+        ),
+        ArchSpec("ca_mlp", _extra("ca_mlp"), False, _mlp(_extra("ca_mlp")), "CA(MLP): own obs + capability"),
+        ArchSpec(
+            "ca_gnn", _extra("ca_gnn"), True, _gnn(_extra("ca_gnn"), False), "CA(GNN): capability only at the head"
+        ),
+        ArchSpec(
+            "ca_cc_gnn",
+            _extra("ca_cc_gnn"),
+            True,
+            _gnn(_extra("ca_cc_gnn"), True),
+            "CA+CC(GNN): capability communicated",
+        ),
     ]
 }
 

@@ -23,7 +23,9 @@ def config_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def checkpoint(parts: Parts, cfg: TrainConfig, obs: torch.Tensor, stats: EpisodeStats, steps: int, updates: int) -> dict:
+def checkpoint(
+    parts: Parts, cfg: TrainConfig, obs: torch.Tensor, stats: EpisodeStats, steps: int, updates: int
+) -> dict:
     env = parts.env
     meta = {"arch": cfg.arch.name, "env": cfg.env.name, "variant": cfg.env.variant, "obs_dim": env.obs_dim,
             "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "team_size": cfg.env.team_size, "steps": steps,

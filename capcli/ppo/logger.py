@@ -17,7 +17,8 @@ from capcli.store.runs import EPISODE_KEYS, PROGRESS_CSV, STEP_KEY
 
 
 def log(logger: Logger, timing: dict[str, float], episodes: dict[str, float], losses: dict[str, float]) -> None:
-    """One row: ``time/*``, ``rollout/ep_return_mean``, ``rollout/ep_len_mean``, ``rollout/<metric>_mean``, ``train/*``."""
+    """One row: ``time/*``, ``rollout/ep_return_mean``, ``rollout/ep_len_mean``, ``rollout/<metric>_mean``,
+    ``train/*``."""
     for name, value in timing.items():
         logger.record(f"time/{name}", value)
     for name, value in episodes.items():

@@ -30,7 +30,11 @@ def resolve_device(name: str) -> torch.device:
 def check_algo(algo: AlgoConfig) -> None:
     positive = ["num_envs", "num_steps", "update_epochs", "num_minibatches", "checkpoint_every", "nstep",
                 "target_update_every", "resample_every", "log_every"]
-    bad = [f"{name}={getattr(algo, name)!r}" for name in positive if not (isinstance(getattr(algo, name), int) and getattr(algo, name) >= 1)]
+    bad = [
+        f"{name}={getattr(algo, name)!r}"
+        for name in positive
+        if not (isinstance(getattr(algo, name), int) and getattr(algo, name) >= 1)
+    ]
     if bad:
         raise ValueError(f"algo settings must be integers >= 1: {', '.join(bad)}")
     if algo.num_minibatches > algo.num_envs * algo.num_steps:
@@ -64,7 +68,9 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
     algo = cfg.algo
     env = make_env(cfg.env.name, algo.num_envs, cfg.env.team_size, variant=cfg.env.variant, seed=cfg.seed,
                    device=str(device), comm_radius=cfg.env.comm_radius, safety=cfg.env.safety)
-    resampler = TeamResampler(cfg.env.name, algo.num_envs, resample_every=algo.resample_every, seed=cfg.seed, device=str(device))
+    resampler = TeamResampler(
+        cfg.env.name, algo.num_envs, resample_every=algo.resample_every, seed=cfg.seed, device=str(device)
+    )
     get_arch(cfg.arch.name).check_team(resampler.team)
     actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden).to(device)
     critic = make_critic(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.env.team_size, cfg.arch.hidden).to(device)

@@ -30,7 +30,7 @@ class Rollout:
     done: torch.Tensor
 
     @staticmethod
-    def allocate(T: int, B: int, N: int, obs_dim: int, cap_dim: int, device: torch.device) -> "Rollout":
+    def allocate(T: int, B: int, N: int, obs_dim: int, cap_dim: int, device: torch.device) -> Rollout:
         def z(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
             return torch.zeros(shape, dtype=dtype, device=device)
 

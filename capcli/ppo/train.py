@@ -15,15 +15,22 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from torch import nn
 
 from capcli.orchestration.schema import AlgoConfig, TrainConfig
 from capcli.ppo import checkpoint as ckpt
-from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, gae, normalise, nstep_returns, value_loss
+from capcli.ppo.functional import (
+    categorical_logprob_entropy,
+    clipped_policy_loss,
+    gae,
+    normalise,
+    nstep_returns,
+    value_loss,
+)
 from capcli.ppo.logger import log, make_logger
 from capcli.ppo.parts import Parts, build_parts, resolve_device
 from capcli.ppo.rollout import EpisodeStats, Rollout, collect
@@ -99,7 +106,15 @@ def update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> dict[str, float]:
             totals += torch.stack([pg.loss.detach(), v_loss.detach(), ent.detach(), pg.approx_kl, pg.clip_fraction,
                                    actor_norm.detach(), critic_norm.detach()])
             n += 1
-    names = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "actor_grad_norm", "critic_grad_norm")
+    names = (
+        "policy_loss",
+        "value_loss",
+        "entropy",
+        "approx_kl",
+        "clip_fraction",
+        "actor_grad_norm",
+        "critic_grad_norm",
+    )
     out = dict(zip(names, (totals / n).tolist()))
     var_y = returns.var()
     out["explained_variance"] = float(1.0 - (returns - values).var() / var_y) if var_y > 0 else float("nan")

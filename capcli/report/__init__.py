@@ -28,7 +28,7 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
 
     data = load.load_store(store, name)
     scores = stats.seed_scores(data.episodes)
-    summary = tables.study_order(stats.summarize(scores, stats.episode_spread(data.episodes)))
+    summary = tables.study_order(stats.summarise(scores, stats.episode_spread(data.episodes)))
     tables.write_tables(data.episodes, summary, out)
     figs = figures.write_figures(data.episodes, data.curves, out)
     results = claims.evaluate_claims(scores)

@@ -14,12 +14,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from capcli.report.spec import ARCH_ORDER, applies
+from capcli.report.spec import ARCH_ORDER
+from capcli.study import CAP_DIMS, EPISODE_STEPS, TEAM_SIZES, applies
 
-HSN_STEPS = 81
-HMT_STEPS = 100
-CAP_DIM = {"hmt": 2, "hsn": 1}
-SIZES = {"train": (4,), "new-teams": (3, 4, 5), "new-robots": (3, 4, 5), "large-teams": (8, 10, 15)}
+HSN_STEPS = EPISODE_STEPS["hsn"]
+HMT_STEPS = EPISODE_STEPS["hmt"]
 
 # Mean return and steps (HMT) per env x split x arch, shaped so that every claim C1..C7 holds.
 PAPER_LIKE: dict[str, dict[str, dict[str, dict[str, float]]]] = {
@@ -57,7 +56,7 @@ def synth_episodes(
     episode noise is symmetric around that, so seed means sit near target + offset.
     """
     means = (means or PAPER_LIKE)[env][split][arch]
-    sizes = sizes or SIZES[split]
+    sizes = sizes or TEAM_SIZES[split]
     rng = np.random.default_rng([seed, ARCH_ORDER.index(arch) if arch in ARCH_ORDER else 9, len(split), len(env)])
     n = teams * episodes
     frames = []
@@ -69,7 +68,7 @@ def synth_episodes(
             "split": split, "team_index": team_index, "team_size": size,
             "episode": np.tile(np.arange(episodes), teams), "episode_index": np.arange(n),
             # (N, C) per team as the writer stores them: C = 2 for HMT (lumber, concrete), 1 for HSN.
-            "capabilities": [[[0.5] * CAP_DIM[env]] * size] * n, "ids": [list(range(size))] * n, "return": ret,
+            "capabilities": [[[0.5] * CAP_DIMS[env]] * size] * n, "ids": [list(range(size))] * n, "return": ret,
         }
         if env == "hmt":
             steps = np.clip(np.round(means["steps"] * (1 + offset[1]) + rng.normal(0, 5.0, n)), 5, HMT_STEPS)
@@ -105,7 +104,7 @@ def synth_episodes(
 
 
 def synth_frame(seeds: int = 3, means: dict | None = None, envs=("hmt", "hsn"), archs=ARCH_ORDER,
-                splits=tuple(SIZES), **kwargs) -> pd.DataFrame:
+                splits=tuple(TEAM_SIZES), **kwargs) -> pd.DataFrame:
     """All runs' episodes in one frame (ID archs skip new-robots, as evaluate does)."""
     parts = [
         synth_episodes(env, arch, seed, split, means=means, **kwargs)
@@ -123,11 +122,22 @@ def write_progress(path: Path, env: str, arch: str, seed: int, updates: int = 50
     start = target - 3 * abs(target) - 1
     curve = target + (start - target) * np.exp(-steps / 4e5) + rng.normal(0, 0.05 * abs(target) + 0.01, updates)
     path.parent.mkdir(parents=True, exist_ok=True)
-    pd.DataFrame({"time/total_timesteps": steps, "rollout/ep_return_mean": curve, "train/loss": 0.0}).to_csv(path, index=False)
+    pd.DataFrame({"time/total_timesteps": steps, "rollout/ep_return_mean": curve, "train/loss": 0.0}).to_csv(
+        path, index=False
+    )
 
 
-def write_store(root: Path, seeds: int = 3, teams: int = 100, episodes: int = 10, means: dict | None = None,
-                experiment: str = "default", envs=("hmt", "hsn"), archs=ARCH_ORDER, splits=tuple(SIZES)) -> list[Path]:
+def write_store(
+    root: Path,
+    seeds: int = 3,
+    teams: int = 100,
+    episodes: int = 10,
+    means: dict | None = None,
+    experiment: str = "default",
+    envs=("hmt", "hsn"),
+    archs=ARCH_ORDER,
+    splits=tuple(TEAM_SIZES),
+) -> list[Path]:
     """A synthetic result store: eval/<split>.mcap per run and split, train/progress.csv per run."""
     from capcli.store.episodes import write_episode_file
     from capcli.store.runs import RunDir

@@ -92,30 +92,72 @@ def _unique(checks: list[Check]) -> tuple[Check, ...]:
 GOOD_HSN = ("id_mlp", "id_gnn", "ca_gnn", "ca_cc_gnn")
 
 CLAIMS: tuple[Claim, ...] = (
-    Claim("C1", "hmt", "train", (4,),
-          "HMT, training teams: capability-aware archs need no more steps than ID archs, with comparable return.",
-          _unique(_pairs("no_worse", "steps", CA_ARCHS, ID_ARCHS) + _pairs("comparable", "return", CA_ARCHS, ID_ARCHS))),
-    Claim("C2", "hmt", "new-teams", (3, 4, 5),
-          "HMT, new teams (3, 4, 5): CA archs beat ID archs on return and steps; CA(MLP) takes the fewest steps.",
-          _unique(_pairs("better", "return", CA_ARCHS, ID_ARCHS) + _pairs("better", "steps", CA_ARCHS, ID_ARCHS)
-                  + _pairs("better", "steps", ("ca_mlp",), ID_ARCHS + CA_ARCHS))),
-    Claim("C3", "hmt", "new-robots", (3, 4, 5),
-          "HMT, new robots: CA(MLP) and CA(GNN) need fewer steps than CA+CC(GNN).",
-          _unique(_pairs("better", "steps", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",)))),
-    Claim("C4", "hmt", "large-teams", (8, 10, 15),
-          "HMT, large teams (8, 10, 15): CA archs beat ID archs on steps.",
-          _unique(_pairs("better", "steps", CA_ARCHS, ID_ARCHS))),
-    Claim("C5", "hsn", "train", (4,),
-          "HSN, training teams: every arch but CA(MLP) reaches comparable return; CA(MLP) is worse.",
-          _unique([Check("comparable", "return", a, b) for i, a in enumerate(GOOD_HSN) for b in GOOD_HSN[i + 1:]]
-                  + _pairs("better", "return", GOOD_HSN, ("ca_mlp",)))),
-    Claim("C6", "hsn", "new-teams", (3, 4, 5),
-          "HSN, new teams: CA+CC(GNN) has the best return; both ID archs are below all CA archs.",
-          _unique(_pairs("better", "return", ("ca_cc_gnn",), ID_ARCHS + CA_ARCHS)
-                  + _pairs("better", "return", CA_ARCHS, ID_ARCHS))),
-    Claim("C7", "hsn", "new-robots", (3, 4, 5),
-          "HSN, new robots: CA+CC(GNN) > CA(GNN) > CA(MLP) in return.",
-          (Check("better", "return", "ca_cc_gnn", "ca_gnn"), Check("better", "return", "ca_gnn", "ca_mlp"))),
+    Claim(
+        "C1",
+        "hmt",
+        "train",
+        (4,),
+        "HMT, training teams: capability-aware archs need no more steps than ID archs, with comparable return.",
+        _unique(_pairs("no_worse", "steps", CA_ARCHS, ID_ARCHS) + _pairs("comparable", "return", CA_ARCHS, ID_ARCHS)),
+    ),
+    Claim(
+        "C2",
+        "hmt",
+        "new-teams",
+        (3, 4, 5),
+        "HMT, new teams (3, 4, 5): CA archs beat ID archs on return and steps; CA(MLP) takes the fewest steps.",
+        _unique(
+            _pairs("better", "return", CA_ARCHS, ID_ARCHS)
+            + _pairs("better", "steps", CA_ARCHS, ID_ARCHS)
+            + _pairs("better", "steps", ("ca_mlp",), ID_ARCHS + CA_ARCHS)
+        ),
+    ),
+    Claim(
+        "C3",
+        "hmt",
+        "new-robots",
+        (3, 4, 5),
+        "HMT, new robots: CA(MLP) and CA(GNN) need fewer steps than CA+CC(GNN).",
+        _unique(_pairs("better", "steps", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",))),
+    ),
+    Claim(
+        "C4",
+        "hmt",
+        "large-teams",
+        (8, 10, 15),
+        "HMT, large teams (8, 10, 15): CA archs beat ID archs on steps.",
+        _unique(_pairs("better", "steps", CA_ARCHS, ID_ARCHS)),
+    ),
+    Claim(
+        "C5",
+        "hsn",
+        "train",
+        (4,),
+        "HSN, training teams: every arch but CA(MLP) reaches comparable return; CA(MLP) is worse.",
+        _unique(
+            [Check("comparable", "return", a, b) for i, a in enumerate(GOOD_HSN) for b in GOOD_HSN[i + 1 :]]
+            + _pairs("better", "return", GOOD_HSN, ("ca_mlp",))
+        ),
+    ),
+    Claim(
+        "C6",
+        "hsn",
+        "new-teams",
+        (3, 4, 5),
+        "HSN, new teams: CA+CC(GNN) has the best return; both ID archs are below all CA archs.",
+        _unique(
+            _pairs("better", "return", ("ca_cc_gnn",), ID_ARCHS + CA_ARCHS)
+            + _pairs("better", "return", CA_ARCHS, ID_ARCHS)
+        ),
+    ),
+    Claim(
+        "C7",
+        "hsn",
+        "new-robots",
+        (3, 4, 5),
+        "HSN, new robots: CA+CC(GNN) > CA(GNN) > CA(MLP) in return.",
+        (Check("better", "return", "ca_cc_gnn", "ca_gnn"), Check("better", "return", "ca_gnn", "ca_mlp")),
+    ),
 )
 
 
@@ -184,7 +226,9 @@ def _verdict(check: Check, c: Comparison, margin: float, p_better: float | None,
 
 
 def run_check(claim: Claim, check: Check, lookup: SeedLookup) -> CheckResult:
-    problems = _data_problems(claim, check.a, check.metric, lookup) + _data_problems(claim, check.b, check.metric, lookup)
+    problems = _data_problems(claim, check.a, check.metric, lookup) + _data_problems(
+        claim, check.b, check.metric, lookup
+    )
     xs = [lookup.get((claim.env, claim.split, s, check.a, check.metric)) for s in claim.sizes]
     ys = [lookup.get((claim.env, claim.split, s, check.b, check.metric)) for s in claim.sizes]
     higher = METRIC_BY_COLUMN[check.metric].higher_is_better

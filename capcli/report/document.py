@@ -29,7 +29,9 @@ def _inventory(data: StoreData) -> str:
     ep = data.episodes
     if ep.empty:
         return "No evaluation episodes were found."
-    counts = ep.groupby(["env", "split", "arch"], observed=True).agg(seeds=("seed", "nunique"), episodes=("seed", "size"))
+    counts = ep.groupby(["env", "split", "arch"], observed=True).agg(
+        seeds=("seed", "nunique"), episodes=("seed", "size")
+    )
     counts = study_order(counts.reset_index())
     rows = []
     for (env, split), g in counts.groupby(["env", "split"], sort=False):

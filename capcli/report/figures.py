@@ -20,17 +20,25 @@ from typing import NamedTuple
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.collections import PolyCollection
+from matplotlib.patches import Patch
 
-from capcli.report.spec import (  # noqa: E402
-    BOX_METRICS, BY_STEP, ENV_TITLE, METRIC_BY_COLUMN, SPLIT_TITLE, SPLITS, arch_colour, arch_label, arch_sort_key,
+from capcli.report.spec import (
+    BOX_METRICS,
+    BY_STEP,
+    ENV_TITLE,
+    METRIC_BY_COLUMN,
+    SPLIT_TITLE,
+    SPLITS,
+    arch_colour,
+    arch_label,
+    arch_sort_key,
 )
-from capcli.report.stats import BAND_RESAMPLES, StepCurve, mean_ci_rows, series_matrix, step_curves  # noqa: E402
-from capcli.store.atomic import atomic_write_bytes  # noqa: E402
+from capcli.report.stats import BAND_RESAMPLES, StepCurve, mean_ci_rows, series_matrix, step_curves
+from capcli.store.atomic import atomic_write_bytes
 
 DPI = 100
 PANEL = (3.7, 2.8)  # inches per panel
@@ -130,7 +138,9 @@ def _box_panel(ax, frame: pd.DataFrame, metric: str, archs: list[str]) -> None:
             _segments(x - cap, x + cap), _segments(s.whislo, s.whislo),
             _segments(x - cap, x + cap), _segments(s.whishi, s.whishi), color="black", lw=1.0, zorder=2)
     ax.plot(_segments(x - half, x + half), _segments(s.median, s.median), color="black", lw=1.0, zorder=2.1)
-    ax.plot(x, s.mean, ls="none", marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4, zorder=2.1)
+    ax.plot(
+        x, s.mean, ls="none", marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4, zorder=2.1
+    )
     ax.set_xlim(0.5, len(present) + 0.5)
     ax.set_xticks(x, [arch_label(a) for a in present], rotation=30, ha="right", fontsize=8)
     arrow = "higher is better" if spec.higher_is_better else "lower is better"
@@ -173,7 +183,9 @@ def train_teams_figure(episodes: pd.DataFrame, path: Path) -> Figure | None:
         _box_panel(ax, frame[frame["env"] == env], metric, archs)
         ax.set_title(f"{ENV_TITLE[env]}: {METRIC_BY_COLUMN[metric].label}", fontsize=10)
     _finish(fig, archs, path, "Evaluation on the training teams")
-    return Figure(path, "Training teams", "Every architecture evaluated on the teams it was trained on (the paper's Fig. 2).")
+    return Figure(
+        path, "Training teams", "Every architecture evaluated on the teams it was trained on (the paper's Fig. 2)."
+    )
 
 
 def env_step_curves(episodes: pd.DataFrame, env: str) -> dict[str, dict[tuple, StepCurve]]:

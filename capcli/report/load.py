@@ -140,7 +140,7 @@ def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
     try:
         table = read_episode_table(path)
         return "ok", _with_identity(table, run, split) if table.num_rows else table
-    except Exception as err:  # noqa: BLE001  any failure of one file is that file's, named
+    except Exception as err:  # any failure of one file is that file's, named
         return "error", f"{type(err).__name__}: {err}"
 
 
@@ -149,7 +149,9 @@ def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
     fallback = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed, "split": split}
     for key, value in fallback.items():
         column = table[key]
-        table = table.set_column(table.column_names.index(key), key, pc.fill_null(column, pa.scalar(value, column.type)))
+        table = table.set_column(
+            table.column_names.index(key), key, pc.fill_null(column, pa.scalar(value, column.type))
+        )
     sizes = table["team_size"]  # a file without team sizes cannot be reported: KeyError names it
     if sizes.null_count:
         raise ValueError(f"{sizes.null_count} episode(s) without a team_size")

@@ -1,4 +1,6 @@
-"""What the report knows about the study: architectures (order, labels, colours), splits, metrics.
+"""How the report shows the study: architectures (labels, colours), split and env titles, metrics.
+
+The facts themselves (which envs, splits, architectures, which use IDs) come from ``capcli.study``.
 
 One table each, so every figure, table and claim uses the same order, names and colours.
 """
@@ -7,37 +9,38 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from capcli import study
+
 
 class Arch(NamedTuple):
     key: str
     label: str
     colour: str
-    capability_aware: bool
 
 
 # Okabe-Ito colours (colour-blind safe): warm for ID baselines, cool for capability-aware ones.
 ARCHS: tuple[Arch, ...] = (
-    Arch("id_mlp", "ID(MLP)", "#E69F00", False),
-    Arch("id_gnn", "ID(GNN)", "#D55E00", False),
-    Arch("ca_mlp", "CA(MLP)", "#56B4E9", True),
-    Arch("ca_gnn", "CA(GNN)", "#009E73", True),
-    Arch("ca_cc_gnn", "CA+CC(GNN)", "#0072B2", True),
+    Arch("id_mlp", "ID(MLP)", "#E69F00"),
+    Arch("id_gnn", "ID(GNN)", "#D55E00"),
+    Arch("ca_mlp", "CA(MLP)", "#56B4E9"),
+    Arch("ca_gnn", "CA(GNN)", "#009E73"),
+    Arch("ca_cc_gnn", "CA+CC(GNN)", "#0072B2"),
 )
-ARCH_ORDER: tuple[str, ...] = tuple(a.key for a in ARCHS)
+ARCH_ORDER: tuple[str, ...] = study.ARCHS
 ARCH_LABEL: dict[str, str] = {a.key: a.label for a in ARCHS}
 ARCH_COLOUR: dict[str, str] = {a.key: a.colour for a in ARCHS}
-ID_ARCHS: tuple[str, ...] = tuple(a.key for a in ARCHS if not a.capability_aware)
-CA_ARCHS: tuple[str, ...] = tuple(a.key for a in ARCHS if a.capability_aware)
+ID_ARCHS: tuple[str, ...] = study.ID_ARCHS
+CA_ARCHS: tuple[str, ...] = tuple(a for a in study.ARCHS if not study.uses_ids(a))
 OTHER_COLOUR = "#777777"  # an arch the study does not know still gets drawn
 
-SPLITS: tuple[str, ...] = ("train", "new-teams", "new-robots", "large-teams")
+SPLITS: tuple[str, ...] = study.SPLITS
 SPLIT_TITLE: dict[str, str] = {
     "train": "training teams",
     "new-teams": "new teams",
     "new-robots": "new robots",
     "large-teams": "large teams",
 }
-ENVS: tuple[str, ...] = ("hmt", "hsn")
+ENVS: tuple[str, ...] = tuple(sorted(study.ENVS))  # the report's order: HMT first, as the paper
 ENV_TITLE: dict[str, str] = {"hmt": "HMT", "hsn": "HSN"}
 
 
@@ -53,9 +56,7 @@ def arch_sort_key(key: str) -> tuple[int, str]:
     return (ARCH_ORDER.index(key) if key in ARCH_ORDER else len(ARCH_ORDER), key)
 
 
-def applies(env: str, split: str, arch: str) -> bool:
-    """ID baselines have no ID for a robot never seen in training, so they skip new-robots."""
-    return not (split == "new-robots" and arch in ID_ARCHS)
+applies = study.applies
 
 
 class Metric(NamedTuple):

@@ -10,7 +10,8 @@ bootstrap over seeds that resamples each arch and team size independently (strat
 from __future__ import annotations
 
 import warnings
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -118,7 +119,7 @@ def episode_spread(episodes: pd.DataFrame) -> pd.DataFrame:
     return spread
 
 
-def summarize(scores: pd.DataFrame, spread: pd.DataFrame | None = None) -> pd.DataFrame:
+def summarise(scores: pd.DataFrame, spread: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per group x metric: n_seeds, n_episodes, mean, std, IQM, CI of the mean over seeds."""
     keys = GROUP + ["metric"]
     grouped = scores.groupby(keys, observed=True, sort=True)["value"]

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -38,7 +38,11 @@ def study_order(frame: pd.DataFrame) -> pd.DataFrame:
     if not cols:
         return frame
     ranked = frame.assign(**{f"_rank_{c}": ranks.get(c, frame[c]) for c in cols})
-    return ranked.sort_values([f"_rank_{c}" for c in cols], kind="stable").drop(columns=[f"_rank_{c}" for c in cols]).reset_index(drop=True)
+    return (
+        ranked.sort_values([f"_rank_{c}" for c in cols], kind="stable")
+        .drop(columns=[f"_rank_{c}" for c in cols])
+        .reset_index(drop=True)
+    )
 
 
 def write_parquet(frame: pd.DataFrame, path: Path) -> None:
@@ -98,8 +102,9 @@ def summary_markdown(summary: pd.DataFrame, heading_level: int = 2) -> str:
     for (env, split), block in summary.groupby(["env", "split"], sort=False, observed=True):
         metrics = [m for m in MD_METRICS.get(env, ()) if m in set(block["metric"])] or \
             _ordered(block["metric"].unique().tolist(), [m.column for m in METRICS])
-        headers = ["team size", "arch", "seeds", "episodes"] + [METRIC_BY_COLUMN[m].label if m in METRIC_BY_COLUMN else m
-                                                                for m in metrics]
+        headers = ["team size", "arch", "seeds", "episodes"] + [
+            METRIC_BY_COLUMN[m].label if m in METRIC_BY_COLUMN else m for m in metrics
+        ]
         rows = []
         for (size, arch), g in block.groupby(["team_size", "arch"], sort=False, observed=True):
             by_metric = g.set_index("metric")

@@ -32,5 +32,8 @@ def print_runs(store: Path) -> None:
             note = "resumes on the next capcli train"
         rows.append((run.experiment, run.env, run.arch, str(run.seed), status, f"{int(record.get('steps') or 0):,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
-    print_table(f"runs in {store}", ("experiment", "env", "arch", "seed", "status", "steps", "last return", "updated", "note"),
-                rows)
+    print_table(
+        f"runs in {store}",
+        ("experiment", "env", "arch", "seed", "status", "steps", "last return", "updated", "note"),
+        rows,
+    )

@@ -14,10 +14,11 @@ import json
 import os
 import socket
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from capcli.errors import UserError
 from capcli.store.atomic import atomic_write_json, atomic_write_text
@@ -48,7 +49,7 @@ class RunDir:
     path: Path
 
     @classmethod
-    def of(cls, root: str | Path, experiment: str, env: str, arch: str, seed: int) -> "RunDir":
+    def of(cls, root: str | Path, experiment: str, env: str, arch: str, seed: int) -> RunDir:
         """The run folder of (experiment, env, arch, seed) under the store ``root``."""
         return cls(Path(root) / experiment / env / arch / f"seed_{seed}")
 

@@ -1,3 +1,2 @@
 # Capability in the encoder input, so it is communicated through the graph.
 name: ca_cc_gnn
-hidden: 64

@@ -1,3 +1,2 @@
 # Capability skips the graph and joins the head (aware, not communicated).
 name: ca_gnn
-hidden: 64

@@ -1,3 +1,2 @@
 # Capability + own observation -> MLP (4 x 64).
 name: ca_mlp
-hidden: 64

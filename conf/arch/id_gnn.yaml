@@ -1,3 +1,2 @@
 # One-hot pool ID in the GNN encoder.
 name: id_gnn
-hidden: 64

@@ -1,7 +1,4 @@
 # Heterogeneous material transport (MPE). Capability: (lumber, concrete) capacity.
+# Every other setting: capcli.orchestration.schema.EnvConfig's defaults.
 name: hmt
-variant: paper
-team_size: 4
-comm_radius: null
-safety: true
 paper_total_steps: 40000000

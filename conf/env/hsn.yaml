@@ -1,7 +1,3 @@
 # Heterogeneous sensor network (MARBLER / Robotarium). Capability: sensing radius.
+# Every other setting: capcli.orchestration.schema.EnvConfig's defaults.
 name: hsn
-variant: paper
-team_size: 4
-comm_radius: null
-safety: true
-paper_total_steps: 20000000

@@ -10,8 +10,9 @@ from __future__ import annotations
 import io
 import json
 import struct
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +26,10 @@ from capcli.store.episodes.format import (
     EpisodeFileError,
     metadata_values,
 )
+
+if TYPE_CHECKING:  # pandas and pyarrow load only when a reader needs them
+    import pandas as pd
+    import pyarrow as pa
 
 _READ_ERRORS: tuple[type[BaseException], ...] = (struct.error, EOFError, ValueError, KeyError, UnicodeDecodeError)
 
@@ -89,7 +94,11 @@ class _Reader:
 
         ids = {c.id for c in self.summary.channels.values() if c.topic == topic}
         indexes = self.summary.chunk_indexes
-        if not ids or not indexes or any(not c.message_index_offsets or c.compression not in ("zstd", "") for c in indexes):
+        if (
+            not ids
+            or not indexes
+            or any(not c.message_index_offsets or c.compression not in ("zstd", "") for c in indexes)
+        ):
             return list(self.messages(topic))
         out: list[bytes] = []
         try:
@@ -100,13 +109,17 @@ class _Reader:
                     continue
                 self.file.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
                 chunk = Chunk.read(ReadDataStream(self.file))
-                data = zstandard.decompress(chunk.data, chunk.uncompressed_size) if chunk.compression == "zstd" else chunk.data
+                data = (
+                    zstandard.decompress(chunk.data, chunk.uncompressed_size)
+                    if chunk.compression == "zstd"
+                    else chunk.data
+                )
                 out += _chunk_messages(data, ids)
         except _read_errors() as err:
             raise EpisodeFileError(self.path, f"{type(err).__name__}: {err}") from None
         return out
 
-    def __enter__(self) -> "_Reader":
+    def __enter__(self) -> _Reader:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -146,7 +159,7 @@ def read_summaries(path: str | Path) -> list[dict[str, Any]]:
         return [json.loads(data) for data in reader.all_messages(EPISODE_TOPIC)]
 
 
-def read_episode_table(path: str | Path) -> "pa.Table":  # noqa: F821
+def read_episode_table(path: str | Path) -> pa.Table:
     """One file's episodes as an Arrow table: a row per ``/episode`` message (list fields as Arrow
     lists), then the run identity columns from its metadata and ``file``.
 
@@ -170,7 +183,7 @@ def read_episode_table(path: str | Path) -> "pa.Table":  # noqa: F821
     return table.append_column("file", pa.array([str(path)] * table.num_rows, pa.string()))
 
 
-def _parse_messages(messages: list[bytes]) -> "pa.Table":  # noqa: F821
+def _parse_messages(messages: list[bytes]) -> pa.Table:
     import pyarrow as pa
     import pyarrow.json as pj
 
@@ -185,7 +198,7 @@ def _parse_messages(messages: list[bytes]) -> "pa.Table":  # noqa: F821
     return table
 
 
-def _inferred_from_text(t: "pa.DataType") -> bool:  # noqa: F821
+def _inferred_from_text(t: pa.DataType) -> bool:
     """Arrow turns ISO-date-like strings into timestamps; such a file takes the exact path."""
     import pyarrow as pa
 
@@ -198,7 +211,7 @@ def _inferred_from_text(t: "pa.DataType") -> bool:  # noqa: F821
     return False
 
 
-def _table_from_rows(rows: list[dict[str, Any]]) -> "pa.Table":  # noqa: F821
+def _table_from_rows(rows: list[dict[str, Any]]) -> pa.Table:
     """The exact (slow) path: Python values per column; a column Arrow cannot type (ragged
     nesting, mixed kinds) is kept as JSON text."""
     import pyarrow as pa
@@ -214,7 +227,7 @@ def _table_from_rows(rows: list[dict[str, Any]]) -> "pa.Table":  # noqa: F821
     return pa.table(columns)
 
 
-def concat_episode_tables(tables: list["pa.Table"]) -> "pa.Table":  # noqa: F821
+def concat_episode_tables(tables: list[pa.Table]) -> pa.Table:
     """Tables of several files as one: numeric types promoted (int + float -> float), a field of
     nulls takes the others' type; a list field whose nesting differs between files (capabilities
     of 1-D and 2-D robots) becomes JSON text in every file."""
@@ -231,7 +244,7 @@ def concat_episode_tables(tables: list["pa.Table"]) -> "pa.Table":  # noqa: F821
     return pa.concat_tables(tables, promote_options="permissive")
 
 
-def _list_depth(t: "pa.DataType") -> int | None:  # noqa: F821
+def _list_depth(t: pa.DataType) -> int | None:
     """How deep lists nest; None where nulls leave it open (all values null or empty lists)."""
     import pyarrow as pa
 
@@ -243,7 +256,7 @@ def _list_depth(t: "pa.DataType") -> int | None:  # noqa: F821
     return None if inner is None else 1 + inner
 
 
-def _as_json_text(table: "pa.Table", names: set[str]) -> "pa.Table":  # noqa: F821
+def _as_json_text(table: pa.Table, names: set[str]) -> pa.Table:
     import pyarrow as pa
 
     for name in names & set(table.column_names):
@@ -254,7 +267,7 @@ def _as_json_text(table: "pa.Table", names: set[str]) -> "pa.Table":  # noqa: F8
     return table
 
 
-def read_episodes(paths: Iterable[str | Path]) -> "pd.DataFrame":  # noqa: F821
+def read_episodes(paths: Iterable[str | Path]) -> pd.DataFrame:
     """One row per episode of every file, plus run identity columns and ``file``; list fields
     as Python lists (``read_episode_table`` keeps them as Arrow lists)."""
     import pandas as pd

@@ -55,7 +55,9 @@ def repair(path: str | Path, out: str | Path | None = None) -> str:
     channels = {r.id: r for r in records if isinstance(r, Channel)}
     metadata = next((r.metadata for r in records if isinstance(r, Metadata) and r.name == METADATA_NAME), None)
     if metadata is None or not channels:
-        raise UserError(f"{path}: nothing to salvage (not even its header and metadata survived); re-run the evaluation")
+        raise UserError(
+            f"{path}: nothing to salvage (not even its header and metadata survived); re-run the evaluation"
+        )
     episode_channel = next((c.id for c in channels.values() if c.topic == EPISODE_TOPIC), None)
     messages = [r for r in records if isinstance(r, Message) and r.channel_id in channels]
     summaries = [m for m in messages if m.channel_id == episode_channel]

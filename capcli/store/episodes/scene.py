@@ -7,9 +7,14 @@ frame's log time as their timestamp, which is how Foxglove places them.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
-ZONE_COLOURS = {"lumber depot": (0.55, 0.35, 0.15), "concrete depot": (0.55, 0.55, 0.6), "construction site": (0.2, 0.6, 0.25)}
+ZONE_COLOURS = {
+    "lumber depot": (0.55, 0.35, 0.15),
+    "concrete depot": (0.55, 0.55, 0.6),
+    "construction site": (0.2, 0.6, 0.25),
+}
 LOAD_COLOURS = ((0.55, 0.35, 0.15), (0.55, 0.55, 0.6))
 """HMT robots carrying lumber / concrete take their depot's colour; empty robots are blue."""
 ROBOT_COLOUR = (0.12, 0.45, 0.85)
@@ -38,7 +43,9 @@ class SceneFrames:
     step label change per frame (building protobuf objects in Python is what costs).
     """
 
-    def __init__(self, env: str, world: dict[str, Any] | None, capabilities: Sequence[Sequence[float]], episode_index: int):
+    def __init__(
+        self, env: str, world: dict[str, Any] | None, capabilities: Sequence[Sequence[float]], episode_index: int
+    ):
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
         world = world_for(env, world)
@@ -52,13 +59,19 @@ class SceneFrames:
         for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
             border.points.add(x=x, y=y, z=0.0)
         for zone in world["zones"]:
-            _disc(self.world, zone["center"], zone["radius"], ZONE_COLOURS.get(zone["name"], (0.5, 0.5, 0.5)), 0.35, 0.002)
+            _disc(
+                self.world, zone["center"], zone["radius"], ZONE_COLOURS.get(zone["name"], (0.5, 0.5, 0.5)), 0.35, 0.002
+            )
         self.label = self.world.texts.add(font_size=14.0, billboard=True, scale_invariant=True)
         _place(self.label.pose, (x0, y1 + 0.1), 0.0)
         _colour(self.label.color, (0.1, 0.1, 0.1), 1.0)
 
         self.robots = self.update.entities.add(id="robots", frame_id="world")
-        self.discs = [_disc(self.robots, (0.0, 0.0), float(c[0]), ROBOT_COLOUR, 0.15, 0.004) for c in capabilities] if env == "hsn" else []
+        self.discs = (
+            [_disc(self.robots, (0.0, 0.0), float(c[0]), ROBOT_COLOUR, 0.15, 0.004) for c in capabilities]
+            if env == "hsn"
+            else []
+        )
         self.spheres, self.texts = [], []
         for i in range(len(capabilities)):
             sphere = self.robots.spheres.add()
@@ -70,7 +83,9 @@ class SceneFrames:
             self.spheres.append(sphere)
             self.texts.append(text)
 
-    def frame(self, log_time: int, step: int, positions: Sequence[Sequence[float]], loads: Sequence[Sequence[float]]) -> bytes:
+    def frame(
+        self, log_time: int, step: int, positions: Sequence[Sequence[float]], loads: Sequence[Sequence[float]]
+    ) -> bytes:
         """The serialised update at ``log_time``: robots at ``positions`` (N x 2), coloured by ``loads``."""
         seconds, nanos = divmod(log_time, 1_000_000_000)
         for entity in (self.world, self.robots):
@@ -90,7 +105,9 @@ def _place(pose: Any, xy: Sequence[float], z: float) -> None:
     pose.orientation.w = 1.0
 
 
-def _disc(entity: Any, centre: Sequence[float], radius: float, rgb: tuple[float, float, float], alpha: float, height: float) -> Any:
+def _disc(
+    entity: Any, centre: Sequence[float], radius: float, rgb: tuple[float, float, float], alpha: float, height: float
+) -> Any:
     """A flat translucent cylinder of diameter 2r: a sensing disc or a zone."""
     disc = entity.cylinders.add(bottom_scale=1.0, top_scale=1.0)
     _place(disc.pose, centre, height / 2)

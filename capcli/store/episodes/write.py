@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +25,7 @@ from capcli.store.episodes.format import (
     encode_json,
     metadata_strings,
 )
+
 
 @dataclass
 class EpisodeSteps:
@@ -102,10 +104,17 @@ class EpisodeWriter:
         for i, summary in enumerate(summaries):
             length = int(summary.get("steps", 0))
             start = self._clock
-            record = dict(summary, episode_index=self.num_episodes, log_time_start=start, log_time_end=start + length * self.step_ns)
+            record = dict(
+                summary,
+                episode_index=self.num_episodes,
+                log_time_start=start,
+                log_time_end=start + length * self.step_ns,
+            )
             if steps is not None:
                 if steps[i].length != length:
-                    raise ValueError(f"episode {self.num_episodes}: summary says {length} steps, record has {steps[i].length}")
+                    raise ValueError(
+                        f"episode {self.num_episodes}: summary says {length} steps, record has {steps[i].length}"
+                    )
                 self._write_states(record, steps[i], scene=bool(scenes[i]) if scenes is not None else False)
             records.append(record)
             self.num_episodes += 1
@@ -158,7 +167,7 @@ class EpisodeWriter:
         self._tmp.unlink(missing_ok=True)
         self._closed = True
 
-    def __enter__(self) -> "EpisodeWriter":
+    def __enter__(self) -> EpisodeWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -178,7 +187,11 @@ def write_episode_file(
 ) -> Path:
     """Write a whole file at once. ``steps[i]``: dict of ``EpisodeSteps`` fields for episode i;
     ``scenes``: per-episode flags, or 'all' / 'none'."""
-    records = [s if isinstance(s, EpisodeSteps) else EpisodeSteps(**{k: np.asarray(v) for k, v in s.items()}) for s in steps] if steps else None
+    records = (
+        [s if isinstance(s, EpisodeSteps) else EpisodeSteps(**{k: np.asarray(v) for k, v in s.items()}) for s in steps]
+        if steps
+        else None
+    )
     if isinstance(scenes, str):
         scenes = [scenes == "all"] * len(summaries)
     with EpisodeWriter(path, metadata, step_seconds=step_seconds) as writer:

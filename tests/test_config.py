@@ -1,0 +1,51 @@
+"""The config tree composes: every option of every group, against the typed schema, with one home for defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import yaml
+
+from capcli.orchestration.config import GROUPS, compose, conf_dir, group_options
+from capcli.orchestration.schema import TrainConfig
+
+OPTIONS = [(group, option) for group in GROUPS for option in group_options(group)]
+
+
+def test_every_group_has_options():
+    assert {g: group_options(g) for g in GROUPS} == {
+        "env": ["hmt", "hsn"],
+        "arch": ["ca_cc_gnn", "ca_gnn", "ca_mlp", "id_gnn", "id_mlp"],
+        "algo": ["mappo", "mappo_paper"],
+        "experiment": ["default", "paper", "quick", "smoke"],
+    }
+
+
+@pytest.mark.parametrize("group, option", OPTIONS)
+def test_every_option_composes(group, option):
+    cfg = compose([f"{group}={option}"])
+    assert isinstance(cfg, TrainConfig)
+    assert getattr(cfg, group).name == option
+    assert cfg.algo.total_steps >= 1 and cfg.env.team_size == 4
+
+
+def test_yaml_restates_no_default():
+    """A group option's YAML holds only what it changes: no value equal to the dataclass default."""
+    defaults = dataclasses.asdict(TrainConfig())
+    for group in ("env", "arch", "algo"):
+        for option in group_options(group):
+            values = yaml.safe_load((conf_dir() / group / f"{option}.yaml").read_text())
+            same = {k: v for k, v in values.items() if k != "name" and defaults[group].get(k) == v}
+            assert not same, f"{group}/{option}.yaml restates defaults {same}"
+
+
+def test_config_yaml_has_no_dead_hydra_dirs():
+    hydra = yaml.safe_load((conf_dir() / "config.yaml").read_text())["hydra"]
+    assert "run" not in hydra and "dir" not in hydra.get("sweep", {})
+
+
+def test_paper_experiment_takes_the_env_budget():
+    assert compose(["experiment=paper", "env=hmt"]).algo.total_steps == 40_000_000
+    assert compose(["experiment=paper", "env=hsn"]).algo.total_steps == 20_000_000
+    assert compose(["experiment=paper"]).algo.advantage == "nstep"
