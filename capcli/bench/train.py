@@ -90,7 +90,7 @@ def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = ()) 
     buf = Rollout.allocate(
         algo.num_steps, algo.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device
     )
-    stats = EpisodeStats(algo.num_envs, parts.env.metric_names, device)
+    stats = EpisodeStats(algo.num_envs, parts.env.metric_names, device, parts.env.final_metrics, parts.env.max_steps)
     obs = parts.env.reset(parts.resampler.team)
     obs = collect(parts, buf, obs, stats)  # warm-up: allocator, thread pool
     update(parts, buf, algo)

@@ -22,7 +22,8 @@ def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") 
     """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta."""
     ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
     meta = ckpt["meta"]
-    actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"]).to(device)
+    actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"],
+                       meta.get("aggregation", "paper")).to(device)
     actor.load_state_dict(ckpt["actor"])
     return actor.eval(), meta
 

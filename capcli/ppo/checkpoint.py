@@ -28,7 +28,8 @@ def checkpoint(
 ) -> dict:
     env = parts.env
     meta = {"arch": cfg.arch.name, "env": cfg.env.name, "variant": cfg.env.variant, "obs_dim": env.obs_dim,
-            "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "team_size": cfg.env.team_size, "steps": steps,
+            "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "aggregation": cfg.arch.aggregation,
+            "team_size": cfg.env.team_size, "steps": steps,
             "comm_radius": cfg.env.comm_radius, "seed": cfg.seed}
     return {
         "meta": meta,

@@ -72,7 +72,7 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
         cfg.env.name, algo.num_envs, resample_every=algo.resample_every, seed=cfg.seed, device=str(device)
     )
     get_arch(cfg.arch.name).check_team(resampler.team)
-    actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden).to(device)
+    actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden, cfg.arch.aggregation).to(device)
     critic = make_critic(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.env.team_size, cfg.arch.hidden).to(device)
     target_critic = copy.deepcopy(critic).requires_grad_(False)
     # Two groups so the gradient norm is clipped per network (as separate actor and critic

@@ -135,7 +135,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | N
     device = resolve_device(cfg.device)
     parts = build_parts(cfg, device)
     env = parts.env
-    stats = EpisodeStats(algo.num_envs, env.metric_names, device)
+    stats = EpisodeStats(algo.num_envs, env.metric_names, device, env.final_metrics, env.max_steps)
     resumed = run.latest_checkpoint.exists()
     if resumed:
         obs, steps, updates = ckpt.restore(ckpt.load(run.latest_checkpoint, device), parts, cfg, stats)
