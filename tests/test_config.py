@@ -18,7 +18,7 @@ def test_every_group_has_options():
         "env": ["hmt", "hsn"],
         "arch": ["ca_cc_gnn", "ca_gnn", "ca_mlp", "id_gnn", "id_mlp"],
         "algo": ["mappo", "mappo_paper"],
-        "experiment": ["default", "paper", "quick", "smoke"],
+        "experiment": ["default", "paper", "quick", "reference", "smoke"],
     }
 
 

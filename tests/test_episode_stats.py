@@ -2,7 +2,7 @@
 
 import torch
 
-from capcli.rollout import EpisodeStats
+from capcli.ppo.rollout import EpisodeStats
 
 
 def test_final_metrics_take_the_last_step_and_steps_to_quota_counts_unfinished_as_max():
@@ -22,11 +22,12 @@ def test_final_metrics_take_the_last_step_and_steps_to_quota_counts_unfinished_a
 
 
 def test_training_log_of_a_real_hmt_run_has_per_episode_quota(tmp_path):
-    from capcli.config import compose
+    from capcli.orchestration.config import compose
     from capcli.ppo import train
+    from capcli.store.runs import RunDir
 
     cfg = compose(["env=hmt", "arch=ca_mlp", "experiment=smoke", "algo.total_steps=2000", "algo.num_steps=100"])
-    train(cfg, tmp_path)
+    train(cfg, RunDir(tmp_path))
     import pandas as pd
 
     log = pd.read_csv(tmp_path / "train" / "progress.csv")

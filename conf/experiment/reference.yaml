@@ -14,7 +14,9 @@ arch:
   aggregation: reference
 algo:
   norm_adv: false
+  bootstrap_truncation: false
+  advantages_per_epoch: true
   num_envs: 64
   num_steps: 100
   resample_every: 5
-  total_steps: 10000000
+  total_steps: ${env.paper_total_steps}  # the budgets the authors trained with
