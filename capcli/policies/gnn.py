@@ -22,7 +22,6 @@ from capcli.envs.api import NUM_ACTIONS, Team
 from capcli.policies.features import Extra, actor_inputs, extra_dim
 from capcli.policies.mlp import layer
 
-
 AGGREGATIONS = ("paper", "reference")
 
 
