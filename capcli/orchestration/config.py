@@ -28,13 +28,19 @@ register_schema()
 
 
 def conf_dir() -> Path:
-    """The config tree: ``conf/`` beside the package (a source checkout or editable install)."""
-    path = Path(__file__).resolve().parents[2] / "conf"
-    if not (path / "config.yaml").is_file():
-        raise UserError(
-            f"capcli's config tree was not found at {path}; install capcli from its source folder (pip install -e .)"
-        )
-    return path
+    """capcli's own config tree: ``capcli/conf/`` inside an installed wheel (package data, copied there from
+    the top-level ``conf/`` by setup.py's build step), else ``conf/`` beside the package (a source checkout
+    or an editable install)."""
+    from importlib.resources import files
+
+    candidates = [Path(str(files("capcli") / "conf")), Path(__file__).resolve().parents[2] / "conf"]
+    for path in candidates:
+        if (path / "config.yaml").is_file():
+            return path
+    raise UserError(
+        f"capcli's config tree was not found (looked in {candidates[0]} and {candidates[1]}); "
+        "reinstall capcli (pip install . or the wheel)"
+    )
 
 
 def group_options(group: str) -> list[str]:

@@ -14,8 +14,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-import torch
-
 
 def publish(tmp: str | Path, path: str | Path) -> None:
     """Give a finished temporary file (mkstemp makes it 0600) the usual permissions and its final name."""
@@ -60,6 +58,8 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 
 def atomic_torch_save(obj: dict[str, Any], path: str | Path) -> None:
     """Save a state-dict-like object (tensors, numbers, strings, nested dicts/lists) atomically."""
+    import torch  # here, not at the top: the light commands (runs, report, store repair) never load torch
+
     buffer = io.BytesIO()
     torch.save(obj, buffer)
     atomic_write_bytes(path, buffer.getvalue())
