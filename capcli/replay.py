@@ -28,6 +28,11 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
     run, out = RunDir(Path(run_dir)), Path(out)
     if out.suffix.lower() not in FORMATS:
         raise UserError(f"--out must end in .png (final frame and trails) or .gif (animation), got {out.name!r}")
+    if not run.path.is_dir():
+        raise UserError(
+            f"{run.path} does not exist; give a run folder STORE/<experiment>/<env>/<arch>/seed_<k> "
+            "(`capcli runs` lists them)"
+        )
     path = run.eval_path(split)
     if not path.is_file():
         held = sorted(p.stem for p in run.eval_dir.glob("*.mcap")) if run.eval_dir.is_dir() else []
@@ -85,7 +90,6 @@ def _title(meta: dict[str, Any], summary: dict[str, Any]) -> str:
 
 def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out: Path, animate: bool) -> None:
     """Render to ``out``: the last frame with full trails, or (``animate``) every frame as a GIF."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
@@ -135,11 +139,32 @@ def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out
         return [*trails, *discs, robots, *labels, step_text]
 
     if animate:
-        animation = FuncAnimation(fig, show, frames=range(frames.num_steps + 1), blit=False)
-        animation.save(str(out), writer=PillowWriter(fps=FPS))
+        _save_gif(fig, [*trails, *discs, robots, *labels, step_text], show, frames.num_steps + 1, out)
     else:
         show(frames.num_steps)
         fig.savefig(out, format="png", bbox_inches="tight")
+
+
+def _save_gif(fig: Any, moving: list[Any], show: Any, count: int, out: Path) -> None:
+    """Draw the static parts once, then per frame only the moving artists over a copy of them (blitting),
+    and hand the pixels straight to Pillow with one shared palette: seconds, not a full redraw per frame."""
+    from PIL import Image
+
+    for artist in moving:
+        artist.set_animated(True)
+    canvas = fig.canvas
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    images = []
+    for t in range(count):
+        canvas.restore_region(background)
+        for artist in show(t):
+            fig.draw_artist(artist)
+        images.append(Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3].copy()))
+    # one palette for every frame (from the last, which holds every trail), so colours do not flicker
+    palette = images[-1].quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+    frames = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in images]
+    frames[0].save(out, format="GIF", save_all=True, append_images=frames[1:], duration=round(1000 / FPS), loop=0)
 
 
 def _robot_label(env: str, i: int, capability: np.ndarray) -> str:

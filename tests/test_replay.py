@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -109,4 +110,24 @@ def test_replay_errors_say_what_to_do(tmp_path: Path) -> None:
     result = runner.invoke(
         app, ["replay", str(tmp_path / "nowhere"), "--split", "train", "--out", str(tmp_path / "x.png")]
     )
-    assert result.exit_code == 2 and "capcli evaluate --split train" in result.output
+    assert result.exit_code == 2 and "nowhere does not exist" in result.output and "evaluate" not in result.output
+    assert "capcli runs" in result.output
+    (tmp_path / "empty_run").mkdir()
+    with pytest.raises(UserError, match="capcli evaluate --split train"):
+        replay_episode(tmp_path / "empty_run", "train", 0, tmp_path / "x.png")
+
+
+def test_gif_takes_a_few_pngs_worth_of_time(tmp_path: Path) -> None:
+    """A 40-step GIF costs a handful of PNGs (the static scene is drawn once); redrawing every frame took ~30."""
+    run_dir = _hmt_run(tmp_path, True, length=40)
+    replay_episode(run_dir, "new-robots", 0, tmp_path / "warm.png")  # fonts, caches
+    png = []
+    for k in range(3):
+        start = time.perf_counter()
+        replay_episode(run_dir, "new-robots", 0, tmp_path / f"one{k}.png")
+        png.append(time.perf_counter() - start)
+    start = time.perf_counter()
+    replay_episode(run_dir, "new-robots", 0, tmp_path / "ep.gif")
+    gif = time.perf_counter() - start
+    assert Image.open(tmp_path / "ep.gif").n_frames == 41
+    assert gif < 15 * sorted(png)[1], f"GIF {gif:.2f} s vs one PNG {sorted(png)[1]:.2f} s"
