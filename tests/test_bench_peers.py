@@ -1,0 +1,95 @@
+"""``bench peers`` (the race) and ``bench env --vs-vmas``: tiny budgets, skipped peers, missing extras."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from capcli.bench import peers
+from capcli.errors import UserError
+from capcli.interop import require
+
+
+def test_missing_extra_is_one_user_error_line():
+    with pytest.raises(UserError) as err:
+        require("capcli_no_such_module", "torchrl")
+    assert str(err.value) == "capcli_no_such_module is not installed: pip install 'capcli[torchrl]'"
+    assert "\n" not in str(err.value)
+
+
+def test_unknown_system_and_bad_budget():
+    with pytest.raises(UserError, match="unknown system"):
+        peers.race(["capcli-resnet"])
+    with pytest.raises(UserError, match="--seconds"):
+        peers.race(["capcli-ca_mlp"], seconds=0)
+
+
+def test_missing_peer_is_skipped_with_the_install_line(monkeypatch, capsys):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "benchmarl" else real(name, *a))
+    rows = peers.run_peers_bench(json_lines=True, systems=["benchmarl-mappo-mlp"], seconds=1)
+    assert rows[0].status == "skipped" and rows[0].reason == "benchmarl is not installed: pip install 'capcli[torchrl]'"
+    line = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert line["system"] == "benchmarl-mappo-mlp" and line["status"] == "skipped"
+
+
+def _row(system, curve, target=-200.0):
+    row = peers.PeerRow(system, "ok", target=target)
+    row.curve = curve
+    row.env_steps, row.train_wall_s = curve[-1][0], curve[-1][1]
+    row.env_steps_per_s = row.env_steps / row.train_wall_s
+    row.final_return = curve[-1][2]
+    for s, w, r in curve:
+        if r >= target and not row.reached:
+            row.reached, row.steps_to_target, row.wall_to_target_s = True, s, w
+    return row
+
+
+def test_ratios_and_return_at_equal_steps():
+    mine = _row("capcli-ca_mlp", [(1000, 0.1, -300.0), (2000, 0.2, -100.0), (3000, 0.3, -90.0)])
+    peer = _row("sb3-ppo", [(1500, 3.0, -250.0), (3000, 6.0, -150.0)])
+    assert peers.return_at(mine, 1500) == pytest.approx(-200.0)
+    assert peers.return_at(mine, 4000) is None
+    (r,) = peers.ratios([mine, peer])
+    assert r["peer"] == "sb3-ppo" and r["env_steps_per_s"] == pytest.approx(20.0)
+    assert r["wall_to_target"] == pytest.approx(30.0) and r["env_steps_to_target"] == pytest.approx(1.5)
+    assert r["capcli_return_at_peer_steps"] == pytest.approx(-90.0)
+
+
+def test_bench_peers_json_tiny_budget(capsys):
+    """One tiny budget for every system whose extra is installed here; the others say why they are skipped."""
+    systems = ["capcli-ca_mlp", "benchmarl-mappo-mlp", "sb3-ppo"]
+    rows = peers.run_peers_bench(json_lines=True, systems=systems, seconds=0.2, quick=True, eval_episodes=1)
+    out = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    got = [o for o in out if "system" in o]
+    assert [o["system"] for o in got] == systems
+    for o, row in zip(got, rows):
+        if o["status"] == "skipped":
+            assert "pip install 'capcli[" in o["reason"]
+            continue
+        assert o["status"] == "ok", o["reason"]
+        assert o["env_steps"] > 0 and o["env_steps_per_s"] > 0 and o["peak_rss_mb"] > 0 and o["evals"] >= 1
+        assert o["start_return"] is not None and o["final_return"] is not None
+    ok = {o["system"] for o in got if o["status"] == "ok"}
+    assert {r["ratio"]["peer"] for r in out if "ratio" in r} == {p for p in ("benchmarl-mappo-mlp", "sb3-ppo")
+                                                                  if p in ok and "capcli-ca_mlp" in ok}
+
+
+def test_vs_vmas_tiny(capsys):
+    pytest.importorskip("vmas", reason="optional extra: pip install 'capcli[vmas]'")
+    from capcli.bench.vmas import run_vmas_bench
+
+    rows = run_vmas_bench(json_lines=True, seconds=0.05, batch_sizes=(1, 4))
+    assert [r["env"] for r in rows] == ["hsn", "hmt", "vmas-navigation"] * 2
+    ratios = [json.loads(line)["ratio"] for line in capsys.readouterr().out.splitlines() if '"ratio"' in line]
+    assert len(ratios) == 4 and all(r["vs_vmas"] > 0 for r in ratios)
+
+
+def test_vs_vmas_bad_seconds():
+    from capcli.bench.vmas import run_vmas_bench
+
+    with pytest.raises(UserError, match="--seconds"):
+        run_vmas_bench(json_lines=True, seconds=0)
