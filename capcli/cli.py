@@ -10,9 +10,15 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from typer.core import TyperCommand, TyperOption
 
 from capcli import __version__
 from capcli.errors import UserError
+
+# Typer 0.29 shows every bool option with a type (`--force <bool>`, even `--help <bool>`); a flag takes
+# no value, so its help shows the flag alone.
+_display_type = TyperOption.display_type_rich
+TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else _display_type(self, ctx)
 
 app = typer.Typer(
     help="Train, evaluate and report heterogeneous multi-robot policies (capability awareness & communication).",
@@ -73,8 +79,49 @@ def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]:
 
 # --- train / runs ------------------------------------------------------------------------
 
+# the keys most often set on the command line, shown under `capcli train --help` with their defaults
+TRAIN_KEYS = ("seed", "device", "torch_threads", "env.team_size", "env.comm_radius", "env.variant",
+              "algo.total_steps", "algo.num_envs", "algo.learning_rate", "arch.hidden", "experiment.name")
 
-@app.command(context_settings={"allow_extra_args": False})
+
+def _train_epilog() -> str:
+    """The config groups with their options, and the most used keys with their defaults (read when shown)."""
+    from capcli.orchestration.config import GROUPS, group_options
+    from capcli.orchestration.schema import TrainConfig
+
+    def default(key: str) -> str:
+        node: object = TrainConfig()
+        for part in key.split("."):
+            node = getattr(node, part)
+        return "null" if node is None else str(node)
+
+    groups = "\n".join(f"  {g}: {', '.join(group_options(g))}" for g in GROUPS)
+    keys = ", ".join(f"{k}={default(k)}" for k in TRAIN_KEYS)
+    return (
+        f"[b]Config groups[/b] (capcli's conf/; add your own options with --config-dir DIR):\n{groups}"
+        f"\n\n[b]Most used keys[/b] (defaults): {keys}, store.root=runs (or --store)."
+        "\n\nLaunchers: hydra/launcher=joblib hydra.launcher.n_jobs=2, submitit_local, submitit_slurm."
+        " Every key and its type: capcli/orchestration/schema.py; the composed result: --cfg job."
+    )
+
+
+class _TrainCommand(TyperCommand):
+    def format_help(self, ctx, formatter) -> None:  # type: ignore[no-untyped-def]
+        self.epilog = _train_epilog()
+        super().format_help(ctx, formatter)
+
+
+def _store_override(overrides: list[str], store: Optional[Path]) -> list[str]:
+    """``--store PATH`` as ``store.root=PATH`` (the two may both be given only if they agree)."""
+    if store is None:
+        return overrides
+    given = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("store.root=")]
+    if any(Path(g) != store for g in given):
+        raise UserError(f"--store {store} and store.root={given[-1]} disagree; give one of them")
+    return [*overrides, f"store.root={store}"] if not given else overrides
+
+
+@app.command(context_settings={"allow_extra_args": False}, cls=_TrainCommand)
 @user_errors
 def train(
     overrides: Optional[list[str]] = typer.Argument(
@@ -82,14 +129,26 @@ def train(
         help="Hydra overrides, e.g. env=hsn,hmt arch=ca_mlp,ca_cc_gnn seed=0,1,2 experiment=smoke "
         "hydra/launcher=joblib",
     ),
-    multirun: bool = typer.Option(False, "--multirun", "-m", help="Run every combination (implied by a comma list)."),
-    force: bool = typer.Option(False, "--force", help="Retrain runs that are done, failed or corrupt from scratch."),
+    multirun: bool = typer.Option(False, "--multirun", "-m",
+                                  help="Run every combination (implied by a comma list)."),
+    force: bool = typer.Option(False, "--force",
+                               help="Retrain runs that are done, failed or corrupt from scratch."),
     cfg: Optional[str] = typer.Option(None, "--cfg", help="Print the composed config (job, hydra or all) and exit."),
+    store: Optional[Path] = typer.Option(None, "--store", help="Root of the result store (same as store.root=PATH)."),
+    config_dir: Optional[Path] = typer.Option(
+        None, "--config-dir",
+        help="Your own config folder: experiment/*.yaml (and env/, arch/, algo/ options) beside capcli's.",
+    ),
 ) -> None:
     """Train a sweep of env x architecture x seed into the result store (skips done runs, resumes partial ones)."""
     from capcli.orchestration.sweep import train_command
 
-    code = train_command(overrides or [], multirun=multirun, force=force, cfg_only=cfg)
+    overrides = _store_override(list(overrides or []), store)
+    if config_dir is not None:
+        from capcli.orchestration.config import user_config_override
+
+        overrides.append(user_config_override(config_dir))
+    code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg)
     if code:
         raise typer.Exit(code)
 
@@ -110,16 +169,20 @@ def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the r
 @user_errors
 def bench_env(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
-    seconds: float = typer.Option(1.0, help="Approximate time per measurement."),
+    seconds: Optional[float] = typer.Option(None, help="Approximate time per measurement (default 1, --quick 2)."),
     batch_sizes: Optional[str] = typer.Option(
-        None, "--batch-sizes", help="Batch sizes, e.g. 1,64 (default 1,64,1024,8192)."
+        None, "--batch-sizes", help="Batch sizes, e.g. 1,64 (default 1,64,1024,8192; --quick 1,1024)."
     ),
+    quick: bool = typer.Option(False, "--quick",
+                               help="A reading in about 10 s: one thread, batch sizes 1 and 1024."),
 ) -> None:
-    """Env steps per second with random actions, per env and batch size."""
-    from capcli.bench.env import BATCH_SIZES, run_env_bench
+    """Env steps per second with random actions, per env and batch size (says up front how long it runs)."""
+    from capcli.bench.env import BATCH_SIZES, QUICK, run_env_bench
 
     sizes = _csv_ints(batch_sizes, "--batch-sizes")
-    run_env_bench(json_lines=json_lines, seconds=seconds, batch_sizes=tuple(sizes) if sizes else BATCH_SIZES)
+    default_sizes, default_seconds = (QUICK["batch_sizes"], QUICK["seconds"]) if quick else (BATCH_SIZES, 1.0)
+    run_env_bench(json_lines=json_lines, seconds=default_seconds if seconds is None else seconds,
+                  batch_sizes=tuple(sizes) if sizes else default_sizes, quick=quick)
 
 
 @bench_app.command("train")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import torch
@@ -62,13 +63,25 @@ def _thread_counts() -> tuple[int, ...]:
     return (1,) if default == 1 else (1, default)
 
 
-def run_env_bench(json_lines: bool, seconds: float, batch_sizes: tuple[int, ...] = BATCH_SIZES) -> None:
+QUICK = {"seconds": 2.0, "batch_sizes": (1, 1024), "threads": (1,)}
+"""``--quick``: one torch thread, two batch sizes, 2 s a row: a reading in about 10 s."""
+
+
+def run_env_bench(json_lines: bool, seconds: float, batch_sizes: tuple[int, ...] = BATCH_SIZES,
+                  quick: bool = False) -> None:
     if seconds <= 0:
         raise UserError(f"--seconds must be > 0, got {seconds}")
+    threads_to_try = QUICK["threads"] if quick else _thread_counts()
+    rows_total = len(threads_to_try) * len(ENV_NAMES) * len(batch_sizes)
+    # said up front, on stderr (the --json lines stay clean): the rows are timed, set-up adds a little
+    print(f"bench env: {rows_total} rows ({len(ENV_NAMES)} envs x batch sizes {','.join(map(str, batch_sizes))} x "
+          f"{len(threads_to_try)} thread setting{'s' * (len(threads_to_try) > 1)}) of {seconds:g} s: about "
+          f"{rows_total * seconds * 1.1 + 2:.0f} s" + ("" if quick else "; --quick gives a reading in about 10 s"),
+          file=sys.stderr, flush=True)
     default = torch.get_num_threads()
     rows = []
     try:
-        for threads in _thread_counts():
+        for threads in threads_to_try:
             torch.set_num_threads(threads)
             for name in ENV_NAMES:
                 for b in batch_sizes:

@@ -228,7 +228,7 @@ def evaluate_store(options: EvalOptions) -> int:
                 outcomes.append(outcome)
     finally:
         torch.set_num_threads(threads)
-    _print_table(options.split, outcomes)
+    _print_table(options.split, outcomes, options.store)
     return 1 if any(o.status == "failed" for o in outcomes) else 0
 
 
@@ -258,7 +258,9 @@ class _Bar:
             self.progress.stop()
 
 
-def _print_table(split: str, outcomes: list[Outcome]) -> None:
+def _print_table(split: str, outcomes: list[Outcome], store: Path) -> None:
+    """The closing table; the files' common path is said once in the title, so no cell holds a long path
+    that rich would have to break in the middle of a name."""
     rows = [
         (
             o.run,
@@ -266,9 +268,9 @@ def _print_table(split: str, outcomes: list[Outcome]) -> None:
             o.status if not o.note else f"{o.status}: {o.note}",
             str(o.episodes or "-"),
             fmt(o.mean_return),
-            o.file,
         )
         for o in sorted(outcomes, key=lambda o: o.run)
     ]
-    print_table(f"capcli evaluate --split {split}: {len(outcomes)} run(s)",
-                ("run", "split", "status", "episodes", "mean return", "file"), rows)
+    print_table(f"capcli evaluate --split {split}: {len(outcomes)} run(s), episode files in "
+                f"{Path(store) / '<run>' / 'eval' / f'{split}.mcap'}",
+                ("run", "split", "status", "episodes", "mean return"), rows)

@@ -43,8 +43,54 @@ def conf_dir() -> Path:
     )
 
 
-def group_options(group: str) -> list[str]:
-    return sorted(p.stem for p in (conf_dir() / group).glob("*.yaml"))
+def group_options(group: str, user_dirs: Sequence[Path] = ()) -> list[str]:
+    """A group's options: capcli's own and those of the user's config folders (``--config-dir``)."""
+    return sorted({p.stem for d in (conf_dir(), *user_dirs) for p in (Path(d) / group).glob("*.yaml")})
+
+
+SEARCHPATH_KEY = "hydra.searchpath"
+
+
+def user_config_override(config_dir: str | Path) -> str:
+    """The Hydra override that adds a user's config folder (``capcli train --config-dir DIR``).
+
+    The folder holds group options beside capcli's (``experiment/*.yaml``, ``env/``, ``arch/``,
+    ``algo/``), composed and validated the same way. It is checked first, so a missing folder, a
+    broken YAML file or an option named like one of capcli's own is one message naming the file.
+    """
+    import yaml
+
+    path = Path(config_dir).expanduser()
+    if not path.is_dir():
+        what = "is a file" if path.exists() else "does not exist"
+        raise UserError(f"--config-dir {config_dir} {what}; give a folder holding experiment/*.yaml (or env/, "
+                        "arch/, algo/ options)")
+    path = path.resolve()
+    own = conf_dir()
+    for file in sorted(path.rglob("*.yaml")):
+        try:
+            yaml.safe_load(file.read_text())
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+            where = getattr(err, "problem_mark", None)
+            at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
+            problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+            raise UserError(f"{file}: not valid YAML{at}: {problem}") from None
+        relative = file.relative_to(path)
+        if relative.parts[0] in GROUPS and (own / relative).is_file():
+            raise UserError(f"{file}: {relative.parts[0]}={file.stem} is one of capcli's own options, and capcli's "
+                            "would win; give yours another name")
+    return f"{SEARCHPATH_KEY}=[file://{path}]"
+
+
+def _user_dirs(overrides: Sequence[str]) -> list[Path]:
+    """The folders a ``hydra.searchpath=[file://...]`` override adds (for the error message's options)."""
+    dirs = []
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        if sep and key.lstrip("+") == SEARCHPATH_KEY:
+            entries = [v.replace("\\", "").strip(" '\"") for v in value.strip("[]").split(",")]  # un-escape
+            dirs += [Path(v[len("file://"):]) for v in entries if v.startswith("file://")]
+    return dirs
 
 
 def to_train_config(cfg: DictConfig | dict[str, Any]) -> TrainConfig:
@@ -66,11 +112,11 @@ def compose(overrides: Sequence[str] = ()) -> TrainConfig:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             cfg = hydra_compose(config_name="config", overrides=list(overrides))
     except (HydraException, OmegaConfBaseException) as err:
-        raise UserError(describe_config_error(err)) from None
+        raise UserError(describe_config_error(err, _user_dirs(overrides))) from None
     return to_train_config(cfg)
 
 
-def describe_config_error(err: BaseException) -> str:
+def describe_config_error(err: BaseException, user_dirs: Sequence[Path] = ()) -> str:
     """One paragraph: Hydra's own message and its cause (they name the key), plus the valid options."""
     parts: list[str] = []
     seen: BaseException | None = err
@@ -89,7 +135,7 @@ def describe_config_error(err: BaseException) -> str:
             if line not in parts:
                 parts.append(line)
         seen = seen.__cause__ or seen.__context__
-    hints = "; ".join(f"{g}: {', '.join(group_options(g))}" for g in GROUPS)
+    hints = "; ".join(f"{g}: {', '.join(group_options(g, user_dirs))}" for g in GROUPS)
     return (
         f"bad configuration: {' '.join(parts)}\n"
         f"valid group options: {hints}. Keys and types: capcli/orchestration/schema.py; "

@@ -210,6 +210,9 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         # node refers to keys outside itself, so it is shown as written
         argv = overrides + ["--cfg", cfg_only] + (["--resolve"] if cfg_only == "job" else [])
         return _call_hydra(argv)
+    from capcli.launchers.checks import check_launcher
+
+    check_launcher(overrides)  # Slurm or Ray asked for but not installed or not reachable: one message
     jobs = _validate(overrides)
     multirun = multirun or _is_sweep(overrides)
     _check_store(jobs[0].store.root)
