@@ -13,7 +13,7 @@ from pathlib import Path
 
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, TensorBoardOutputFormat
 
-from capcli.store.runs import EPISODE_KEYS, PROGRESS_CSV, STEP_KEY
+from capcli.store.runs import PROGRESS_CSV, STEP_KEY, episode_key
 
 
 def log(logger: Logger, timing: dict[str, float], episodes: dict[str, float], losses: dict[str, float]) -> None:
@@ -22,7 +22,7 @@ def log(logger: Logger, timing: dict[str, float], episodes: dict[str, float], lo
     for name, value in timing.items():
         logger.record(f"time/{name}", value)
     for name, value in episodes.items():
-        logger.record(EPISODE_KEYS.get(name, f"rollout/{name}_mean"), value)
+        logger.record(episode_key(name), value)
     for name, value in losses.items():
         logger.record(f"train/{name}", value)
     logger.dump(step=int(timing["total_timesteps"]))
@@ -54,6 +54,17 @@ def _step(row: list[str], header: list[str]) -> float:
         return float("inf")
 
 
+def _tensorboard(folder: Path, resume_step: int | None) -> TensorBoardOutputFormat:
+    """SB3's TensorBoard writer; on resume its events after ``resume_step`` (logged before a crash and about to
+    be logged again) are purged, so TensorBoard holds each step once."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    tb = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)
+    tb.writer = SummaryWriter(log_dir=str(folder), purge_step=None if resume_step is None else resume_step + 1)
+    tb._is_closed = False
+    return tb
+
+
 def make_logger(folder: Path, stdout: bool, resume_step: int | None) -> Logger:
     """SB3 logger writing ``progress.csv`` and TensorBoard events into ``folder`` (+ stdout).
 
@@ -68,7 +79,7 @@ def make_logger(folder: Path, stdout: bool, resume_step: int | None) -> Logger:
         csv_format.file.write(kept)
         csv_format.file.flush()
         csv_format.keys = list(header)
-    formats = [csv_format, TensorBoardOutputFormat(str(folder))]
+    formats = [csv_format, _tensorboard(folder, resume_step)]
     if stdout:
         formats.insert(0, HumanOutputFormat(sys.stdout))
     return Logger(folder=str(folder), output_formats=formats)

@@ -18,7 +18,7 @@ __all__ = ["build_report"]
 
 def build_report(store: Path, experiment: str | None = None, out: Path | None = None) -> Path:
     """Write the report of one experiment into ``out`` (default STORE/<experiment>/report); returns it."""
-    from capcli.report import claims, document, figures, load, stats, tables
+    from capcli.report import claims, document, figures, load, setup, stats, tables
 
     start = time.perf_counter()
     store = Path(store)
@@ -27,13 +27,18 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     out.mkdir(parents=True, exist_ok=True)
 
     data = load.load_store(store, name)
+    setup.check_setups(data.setups, name)  # mixed setups are refused before anything is written
+    setup.check_evaluations(data.evals, name)
+    setups = setup.env_setups(data.setups, data.evals)
     scores = stats.seed_scores(data.episodes)
     summary = tables.study_order(stats.summarise(scores, stats.episode_spread(data.episodes)))
-    tables.write_tables(data.episodes, summary, out)
+    tables.write_tables(data.episodes, summary, out, setups)
     figs = figures.write_figures(data.episodes, data.curves, out)
     results = claims.evaluate_claims(scores)
-    claims_md = claims.render_claims(results)
+    preliminary = {env: s.preliminary for env, s in setups.items()}
+    claims_md = claims.render_claims(results, preliminary, setup.render_setups(setups))
     atomic_write_text(out / "claims.md", claims_md)
-    report = document.render_report(data, summary, figs, results, claims_md, out, time.perf_counter() - start)
+    report = document.render_report(data, summary, figs, results, claims_md, out, time.perf_counter() - start,
+                                    setups)
     atomic_write_text(out / "REPORT.md", report)
     return out

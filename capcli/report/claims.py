@@ -272,21 +272,42 @@ def evaluate_claims(scores: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) ->
 # --- claims.md ------------------------------------------------------------------------------
 
 
+def _qualifier(result: ClaimResult, preliminary: dict[str, str | None] | None) -> str:
+    label = (preliminary or {}).get(result.claim.env)
+    return f", {label}" if label else ""
+
+
 def _fmt(x: float) -> str:
     return "n/a" if x is None or np.isnan(x) else f"{x:.3g}"
 
 
-def render_claims(results: list[ClaimResult]) -> str:
+def labelled(result: ClaimResult, preliminary: dict[str, str | None] | None = None) -> str:
+    """The verdict with its qualifier: 'holds, preliminary (5% of the paper's budget)'."""
+    label = (preliminary or {}).get(result.claim.env)
+    return f"{result.verdict}, {label}" if label else result.verdict
+
+
+def render_claims(results: list[ClaimResult], preliminary: dict[str, str | None] | None = None,
+                  setup_md: str | None = None) -> str:
+    """claims.md. ``preliminary``: env -> the label of verdicts from runs below the paper's
+    budget; ``setup_md``: the table of what produced the numbers (``report.setup.render_setups``)."""
     lines = ["# Claims of the paper, checked on this store", ""]
     tally = {v: sum(r.verdict == v for r in results) for v in (HOLDS, FAILS, INCONCLUSIVE)}
     lines += [f"**{tally[HOLDS]} hold, {tally[FAILS]} do not hold, {tally[INCONCLUSIVE]} inconclusive.**", ""]
+    labels = {env: label for env, label in (preliminary or {}).items() if label}
+    if labels:
+        lines += ["Verdicts from runs trained below the paper's budget are **preliminary**: "
+                  + "; ".join(f"{ENV_TITLE.get(env, env)}: {label}" for env, label in sorted(labels.items()))
+                  + ". A longer run may change them.", ""]
     lines += ["| claim | verdict | statement |", "|---|---|---|"]
-    lines += [f"| {r.claim.key} | **{r.verdict}** | {r.claim.text} |" for r in results]
+    lines += [f"| {r.claim.key} | **{r.verdict}**{_qualifier(r, preliminary)} | {r.claim.text} |" for r in results]
+    if setup_md:
+        lines += ["", "## What produced these numbers", "", setup_md]
     lines += ["", "## Decision rules", "", DECISION_RULES]
     for r in results:
         c = r.claim
         sizes = ", ".join(map(str, c.sizes))
-        lines += [f"## {c.key}: {r.verdict}", "", f"> {c.text}", "",
+        lines += [f"## {c.key}: {labelled(r, preliminary)}", "", f"> {c.text}", "",
                   f"{ENV_TITLE.get(c.env, c.env)}, split `{c.split}` ({SPLIT_TITLE.get(c.split, c.split)}), "
                   f"team sizes {sizes}.", ""]
         if r.reasons:

@@ -43,15 +43,28 @@ def _inventory(data: StoreData) -> str:
     return markdown_table(["env", "split", "team sizes", "arch: seeds / episodes"], rows)
 
 
+def _glance(claims: list[ClaimResult], verdict: str, preliminary: dict[str, str | None]) -> str:
+    """'C1, C2 (preliminary (5% of the paper's budget)); C5': keys grouped by their env's label."""
+    groups: dict[str | None, list[str]] = {}
+    for r in claims:
+        if r.verdict == verdict:
+            groups.setdefault(preliminary.get(r.claim.env), []).append(r.claim.key)
+    parts = [", ".join(keys) + (f" — {label}" if label else "") for label, keys in groups.items()]
+    return "; ".join(parts) or "none"
+
+
 def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure], claims: list[ClaimResult],
-                  claims_md: str, out: Path, seconds: float) -> str:
+                  claims_md: str, out: Path, seconds: float, setups: dict | None = None) -> str:
     def rel(p: Path) -> str:
         try:
             return str(p.relative_to(out))
         except ValueError:
             return str(p)
 
-    tally = {v: [r.claim.key for r in claims if r.verdict == v] for v in (HOLDS, FAILS, INCONCLUSIVE)}
+    from capcli.report.setup import render_setups
+
+    setups = setups or {}
+    preliminary = {env: s.preliminary for env, s in setups.items()}
     lines = [
         f"# Report: experiment `{data.experiment}`", "",
         f"- store: `{data.store.resolve()}`",
@@ -60,10 +73,12 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         f"- runs: {len(data.runs)}; episode files read: {len(data.files)}; episodes: {len(data.episodes):,}",
         "",
         "## Verdicts at a glance", "",
-        f"- holds: {', '.join(tally[HOLDS]) or 'none'}",
-        f"- does not hold: {', '.join(tally[FAILS]) or 'none'}",
-        f"- inconclusive: {', '.join(tally[INCONCLUSIVE]) or 'none'}",
+        f"- holds: {_glance(claims, HOLDS, preliminary)}",
+        f"- does not hold: {_glance(claims, FAILS, preliminary)}",
+        f"- inconclusive: {_glance(claims, INCONCLUSIVE, preliminary)}",
         "",
+        "## What produced these numbers", "",
+        render_setups(setups), "",
         "Details, statistics and decision rules: [claims.md](claims.md) (included below).", "",
         "## What the report is built on", "",
         _inventory(data), "",

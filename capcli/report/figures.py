@@ -1,6 +1,6 @@
 """Figures in the paper's layout, one colour per architecture everywhere (matplotlib, Agg).
 
-- training_curves.png: team return vs env steps, mean and 95% CI over seeds per arch.
+- training_curves.png: team return (and HMT's quota met, steps to quota) vs env steps, mean and range over seeds.
 - train_teams.png: the paper's Fig. 2 (training teams: HMT return, steps; HSN return, overlap).
 - <env>_<split>_boxes.png: box plots per arch, rows = metrics, columns = team sizes. Boxes pool
   every episode of every seed (as the paper's); whiskers reach the furthest episode within 1.5
@@ -37,7 +37,7 @@ from capcli.report.spec import (
     arch_label,
     arch_sort_key,
 )
-from capcli.report.stats import BAND_RESAMPLES, StepCurve, mean_ci_rows, series_matrix, step_curves
+from capcli.report.stats import StepCurve, series_matrix, step_curves
 from capcli.store.atomic import atomic_write_bytes
 
 DPI = 100
@@ -237,16 +237,31 @@ def by_step_figure(curves: dict[str, dict[tuple, StepCurve]], env: str, split: s
     return Figure(path, title, caption)
 
 
+CURVE_PANELS = (("return", "team return (rollout mean)", 1.0), ("quota_met", "% episodes meeting the quota", 100.0),
+                ("steps_to_quota", "steps to quota (100 = not met)", 1.0))
+"""Training-curve panels: the return for every env, plus the per-episode quota statistics where logged."""
+
+
+def _curve_panels(curves: pd.DataFrame) -> list[tuple[str, str, str, float]]:
+    envs = [e for e in ("hmt", "hsn") if (curves["env"] == e).any()] + sorted(set(curves["env"]) - {"hmt", "hsn"})
+    panels = []
+    for env in envs:
+        rows = curves[curves["env"] == env]
+        for column, label, scale in CURVE_PANELS:
+            if column in rows.columns and rows[column].notna().any():
+                panels.append((env, column, label, scale))
+    return panels
+
+
 def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
     if curves.empty:
         return None
-    envs = [e for e in ("hmt", "hsn") if (curves["env"] == e).any()] + \
-        sorted(set(curves["env"]) - {"hmt", "hsn"})
     archs = _archs(curves["arch"])
-    fig, axes = _grid(1, len(envs))
-    for ax, env in zip(axes[0], envs):
+    panels = _curve_panels(curves)
+    fig, axes = _grid(1, len(panels))
+    for ax, (env, column, label, scale) in zip(axes[0], panels):
         for arch in archs:
-            runs = curves[(curves["env"] == env) & (curves["arch"] == arch)]
+            runs = curves[(curves["env"] == env) & (curves["arch"] == arch)].dropna(subset=[column])
             if runs.empty:
                 continue
             per_seed = [g.sort_values("step") for _, g in runs.groupby("seed")]
@@ -256,19 +271,20 @@ def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
                 lo, hi = per_seed[0]["step"].iloc[0], per_seed[0]["step"].iloc[-1]
                 per_seed = per_seed[:1]
             x = np.linspace(lo, hi, GRID_POINTS)
-            y = np.stack([np.interp(x, g["step"], g["return"]) for g in per_seed])
+            y = scale * np.stack([np.interp(x, g["step"], g[column]) for g in per_seed])
             ax.plot(x, y.mean(axis=0), color=arch_colour(arch), lw=1.6)
             if len(per_seed) > 1:
-                low, high = mean_ci_rows(y.T, BAND_RESAMPLES)
-                ax.fill_between(x, low, high, color=arch_colour(arch), alpha=0.2, lw=0)
+                ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=arch_colour(arch), alpha=0.2, lw=0)
         ax.set_title(ENV_TITLE.get(env, env), fontsize=10)
         ax.set_xlabel("env steps", fontsize=9)
-        ax.set_ylabel("team return (rollout mean)", fontsize=9)
+        ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     _finish(fig, archs, path, "Training curves")
     return Figure(path, "Training curves",
-                  "Team return during training vs env steps: mean over seeds, band = 95% bootstrap CI over "
-                  "seeds, over the steps every seed has reached.")
+                  "During training (stochastic actions, training teams), against env steps: team return and, for "
+                  "HMT, the share of episodes that met the quota and the steps to quota (an episode that misses "
+                  "the quota counts its full length), each a mean over the episodes finished in an update. Line: "
+                  "mean over seeds; band: the range over seeds; drawn over the steps every seed has reached.")
 
 
 def _render(task: tuple) -> Figure | None:

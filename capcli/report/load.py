@@ -16,9 +16,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from capcli.errors import UserError
+from capcli.report.setup import eval_settings, run_setups
 from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
-from capcli.store.episodes import concat_episode_tables, read_episode_table
-from capcli.store.runs import RETURN_KEY, STEP_KEY, RunDir, find_runs
+from capcli.store.episodes import concat_episode_tables, read_episode_table, read_metadata
+from capcli.store.runs import RETURN_KEY, STEP_KEY, CorruptRunError, RunDir, episode_key, find_runs
 
 log = logging.getLogger("capcli.report")
 
@@ -30,7 +31,9 @@ class StoreData:
     experiment: str
     runs: list[RunDir]
     episodes: pd.DataFrame
-    curves: pd.DataFrame                                   # env, arch, seed, step, return
+    curves: pd.DataFrame                                   # env, arch, seed, step, return[, quota_met, steps_to_quota]
+    setups: pd.DataFrame = field(default_factory=pd.DataFrame)  # one row per run: its setup (report.setup)
+    evals: pd.DataFrame = field(default_factory=pd.DataFrame)   # one row per episode file: its eval settings
     files: list[Path] = field(default_factory=list)        # episode files read
     warnings: list[str] = field(default_factory=list)      # unreadable files and logs
     missing: list[str] = field(default_factory=list)       # runs / splits that do not exist
@@ -64,6 +67,7 @@ def load_store(store: Path, experiment: str) -> StoreData:
     data.missing += _missing_runs(runs)
     data.episodes = _read_episode_files(runs, data)
     data.curves = _read_curves(runs, data)
+    data.setups = _read_setups(runs, data)
     by_status: dict[str, list[str]] = {}
     for run in runs:
         by_status.setdefault(run.status, []).append(f"{run.env}/{run.arch}/seed_{run.seed}")
@@ -102,18 +106,23 @@ def _read_episode_files(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
                 absent.append(split)
         if absent:
             data.missing.append(f"{run.name}: no evaluation of split " + ", ".join(absent))
-    tables = []
+    tables, evals = [], []
     for (run, split), (kind, result) in zip(jobs, _map(_read_one, jobs)):
         path = run.eval_path(split)
         if kind == "error":  # an unreadable file drops itself, never the report
             message = f"skipped unreadable episode file {path}: {result}"
             log.warning(message)
             data.warnings.append(message)
-        elif result.num_rows == 0:
-            data.notes.append(f"{path} holds no episodes")
         else:
+            result, settings = result
+            if result.num_rows == 0:
+                data.notes.append(f"{path} holds no episodes")
+                continue
             tables.append(result)
             data.files.append(path)
+            evals.append({"env": run.env, "arch": run.arch, "seed": run.seed, "split": split, "file": str(path),
+                          **settings})
+    data.evals = pd.DataFrame(evals)
     if not tables:
         return pd.DataFrame(columns=["experiment", "env", "arch", "seed", "split", "team_size", "file"])
     # Per-step series and team columns stay Arrow lists: parquet and the step figures read them
@@ -139,7 +148,8 @@ def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
     path = run.eval_path(split)
     try:
         table = read_episode_table(path)
-        return "ok", _with_identity(table, run, split) if table.num_rows else table
+        settings = eval_settings(read_metadata(path))
+        return "ok", (_with_identity(table, run, split) if table.num_rows else table, settings)
     except Exception as err:  # any failure of one file is that file's, named
         return "error", f"{type(err).__name__}: {err}"
 
@@ -158,7 +168,15 @@ def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
     return table.set_column(table.column_names.index("team_size"), "team_size", sizes.cast(pa.int64()))
 
 
+CURVE_METRICS = ("quota_met", "steps_to_quota")
+"""Per-episode statistics drawn beside the return where a training log has them (HMT)."""
+
+
 def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
+    """One row per logged update: env, arch, seed, step, return, and ``CURVE_METRICS`` (NaN where
+    a log lacks them: logs written before quota met was counted per episode have no steps_to_quota,
+    and their quota_met, a per-step mean, is left out)."""
+    columns = {STEP_KEY: "step", RETURN_KEY: "return", **{episode_key(m): m for m in CURVE_METRICS}}
     frames = []
     for run in runs:
         path = run.progress_csv
@@ -166,7 +184,7 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             data.notes.append(f"{run.name}: no training log (train/progress.csv)")
             continue
         try:
-            curve = pd.read_csv(path, usecols=lambda c: c in (STEP_KEY, RETURN_KEY))
+            curve = pd.read_csv(path, usecols=lambda c: c in columns)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
             message = f"skipped unreadable training log {path}: {err}"
             log.warning(message)
@@ -175,14 +193,31 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
         if STEP_KEY not in curve.columns or RETURN_KEY not in curve.columns:
             data.notes.append(f"{path} has no {STEP_KEY!r} / {RETURN_KEY!r} columns: no training curve")
             continue
-        curve = curve.apply(pd.to_numeric, errors="coerce").dropna()
+        curve = curve.rename(columns=columns).apply(pd.to_numeric, errors="coerce")
+        curve = curve.dropna(subset=["step", "return"])
         if curve.empty:
             data.notes.append(f"{path} has no logged returns yet")
             continue
-        frames.append(pd.DataFrame({
-            "env": run.env, "arch": run.arch, "seed": run.seed,
-            "step": curve[STEP_KEY].to_numpy(float), "return": curve[RETURN_KEY].to_numpy(float),
-        }))
+        if "steps_to_quota" not in curve.columns:
+            curve = curve.drop(columns=["quota_met"], errors="ignore")
+        frame = curve.assign(env=run.env, arch=run.arch, seed=run.seed)
+        frames.append(frame.reindex(columns=["env", "arch", "seed", "step", "return", *CURVE_METRICS]))
     if not frames:
-        return pd.DataFrame(columns=["env", "arch", "seed", "step", "return"])
+        return pd.DataFrame(columns=["env", "arch", "seed", "step", "return", *CURVE_METRICS])
     return pd.concat(frames, ignore_index=True)
+
+
+def _read_setups(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
+    """Each run's setup (``report.setup.run_setups``); runs whose config or run.json cannot be read are named."""
+    configs, records = {}, {}
+    for run in runs:
+        try:
+            configs[run.name] = run.config()
+        except Exception as err:  # a missing or broken config.yaml drops this run's setup, named
+            data.notes.append(f"{run.name}: its config cannot be read ({type(err).__name__}), so its setup is unknown")
+            continue
+        try:
+            records[run.name] = run.read_run_json()
+        except (CorruptRunError, OSError):
+            records[run.name] = {}
+    return run_setups(runs, configs, records)

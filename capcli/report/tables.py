@@ -57,15 +57,31 @@ def write_parquet(frame: pd.DataFrame, path: Path) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def write_tables(episodes: pd.DataFrame, summary: pd.DataFrame, out: Path) -> list[Path]:
+def write_tables(episodes: pd.DataFrame, summary: pd.DataFrame, out: Path, setups: dict | None = None) -> list[Path]:
     """Episodes keep file order (run by run, splits in study order): sorting 360k rows with
-    per-step lists costs more than writing them."""
+    per-step lists costs more than writing them. ``setups`` (env -> ``report.setup.EnvSetup``)
+    adds each env's budget, its share of the paper's, variant and revision to every row, and
+    the setup table to summary.md, so the tables never travel without what produced them."""
+    from capcli.report.setup import render_setups
+
     summary = study_order(summary)
+    setups = setups or {}
+    if not summary.empty and setups:
+        def per_env(fn):
+            return summary["env"].map(lambda e: fn(setups[e]) if e in setups else None)
+
+        summary = summary.assign(
+            budget_steps=per_env(lambda s: s.budget), budget_share_of_paper=per_env(lambda s: s.budget_share),
+            preliminary=per_env(lambda s: s.preliminary is not None),
+            variant=per_env(lambda s: s.setup.get("env.variant")),
+            advantage=per_env(lambda s: s.setup.get("algo.advantage")),
+            git_rev=per_env(lambda s: ";".join(s.revisions)))
     paths = [out / "episodes.parquet", out / "summary.csv", out / "summary.parquet", out / "summary.md"]
     write_parquet(episodes, paths[0])
     atomic_write_text(paths[1], summary.to_csv(index=False))
     write_parquet(summary, paths[2])
-    atomic_write_text(paths[3], summary_markdown(summary))
+    setup_md = f"## What produced these numbers\n\n{render_setups(setups)}\n\n" if setups else ""
+    atomic_write_text(paths[3], setup_md + summary_markdown(summary))
     return paths
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import re
 import socket
 import time
 from collections.abc import Iterator
@@ -24,6 +25,27 @@ from capcli.errors import UserError
 from capcli.store.atomic import atomic_write_json, atomic_write_text
 
 STATUSES = ("running", "interrupted", "done", "failed", "corrupt", "missing")
+RECORDED_STATUSES = ("running", "interrupted", "done", "failed")
+"""The statuses run.json may hold; the others are what a reader concludes."""
+
+# run.json fields and the types they must have (other fields are free).
+_RECORD_TYPES: dict[str, tuple[type, ...]] = {
+    "steps": (int,), "updates": (int,), "return": (int, float, type(None)), "wall_s": (int, float),
+    "error": (str,), "traceback": (str,), "pid": (int,), "resumed": (bool,), "started": (str,),
+    "finished": (str,), "updated": (str,),
+}
+
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+"""Names that become folders of the store: letters, digits, ``_ . -``; no separators, no ``..``, no leading dot."""
+
+
+def check_name(key: str, value: object) -> None:
+    """Raise ``ValueError`` unless ``value`` is safe as one path part of the store (``key`` names it)."""
+    if not isinstance(value, str) or not SAFE_NAME.fullmatch(value) or ".." in value:
+        raise ValueError(
+            f"{key}={value!r} cannot name a store folder: use letters, digits and _ . - only "
+            "(no '/', no '..', not starting with '.')"
+        )
 
 
 class RunLockedError(UserError):
@@ -41,7 +63,12 @@ STEP_KEY = "time/total_timesteps"
 RETURN_KEY = "rollout/ep_return_mean"
 """Log column: mean team return of the episodes finished in the update's rollout."""
 EPISODE_KEYS = {"return": RETURN_KEY, "length": "rollout/ep_len_mean", "episodes": "rollout/episodes"}
-"""Log columns of the episode statistics; any other metric ``m`` is logged as ``rollout/m_mean``."""
+"""Log columns of the episode statistics; any other metric ``m`` is logged as ``episode_key(m)``."""
+
+
+def episode_key(name: str) -> str:
+    """The training log's column of episode statistic ``name`` (a mean over the update's finished episodes)."""
+    return EPISODE_KEYS.get(name, f"rollout/{name}_mean")
 
 
 @dataclass(frozen=True)
@@ -50,7 +77,12 @@ class RunDir:
 
     @classmethod
     def of(cls, root: str | Path, experiment: str, env: str, arch: str, seed: int) -> RunDir:
-        """The run folder of (experiment, env, arch, seed) under the store ``root``."""
+        """The run folder of (experiment, env, arch, seed) under the store ``root``; every part must be a safe
+        name (``check_name``), so the folder is always inside ``root``."""
+        for key, value in (("experiment.name", experiment), ("env.name", env), ("arch.name", arch)):
+            check_name(key, value)
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+            raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
         return cls(Path(root) / experiment / env / arch / f"seed_{seed}")
 
     # --- identity, from the layout ---------------------------------------------------
@@ -130,7 +162,26 @@ class RunDir:
             ) from None
         if not isinstance(record, dict) or "status" not in record:
             raise CorruptRunError(f"{self.run_json_path} has no 'status' field; retrain the run with --force")
+        problems = [] if record["status"] in RECORDED_STATUSES else [
+            f"status {record['status']!r} is not one of {', '.join(RECORDED_STATUSES)}"]
+        for key, types in _RECORD_TYPES.items():
+            value = record.get(key)
+            if key in record and (not isinstance(value, types) or (isinstance(value, bool) and bool not in types)):
+                problems.append(f"{key} is {value!r}, not {'/'.join(t.__name__ for t in types)}")
+            elif key in ("steps", "updates") and key in record and value < 0:
+                problems.append(f"{key} is negative ({value})")
+        if problems:
+            raise CorruptRunError(
+                f"{self.run_json_path} is corrupt ({'; '.join(problems)}); fix or delete it, or retrain the run "
+                "with --force"
+            )
         return record
+
+    def checkpoint_problem(self) -> str:
+        """'' when the final checkpoint is intact, else what is wrong with it (see ``store.checksum``)."""
+        from capcli.store.checksum import checkpoint_problem
+
+        return checkpoint_problem(self.final_checkpoint)
 
     @property
     def status(self) -> str:
@@ -142,16 +193,21 @@ class RunDir:
             return "missing"
         if record["status"] == "running" and not self.is_locked():
             return "interrupted"
+        if record["status"] == "done" and self.checkpoint_problem():
+            return "corrupt"
         return str(record["status"])
 
-    def write_status(self, status: str, **fields: Any) -> dict[str, Any]:
-        """Merge ``fields`` into run.json with the new status (atomically); returns the record."""
+    def write_status(self, status: str, drop: tuple[str, ...] = (), **fields: Any) -> dict[str, Any]:
+        """Merge ``fields`` into run.json with the new status (atomically), without the keys ``drop``; returns
+        the record."""
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
         try:
             record = self.read_run_json()
         except CorruptRunError:
             record = {}
+        for key in drop:
+            record.pop(key, None)
         record.update(fields)
         record["status"] = status
         record["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
@@ -159,16 +215,22 @@ class RunDir:
         return record
 
     def config(self) -> dict[str, Any]:
-        """The resolved config of this run as a nested dict."""
+        """The config of this run as a nested dict, as stored (stored resolved; an interpolation such as
+        ``${oc.env:...}`` in a folder from elsewhere stays text and never reads this process's environment)."""
         from omegaconf import OmegaConf
 
-        return OmegaConf.to_container(OmegaConf.load(self.config_path), resolve=True)  # type: ignore[return-value]
+        return OmegaConf.to_container(OmegaConf.load(self.config_path), resolve=False)  # type: ignore[return-value]
 
     # --- lock ------------------------------------------------------------------------
     def is_locked(self) -> bool:
-        if not self.lock_path.exists():
+        """Whether a live process trains this run; opens ``.lock`` read-only, so a read-only store answers."""
+        try:
+            f = open(self.lock_path)
+        except FileNotFoundError:
             return False
-        with open(self.lock_path, "a+") as f:
+        except PermissionError:
+            return False  # cannot even read it: nothing of ours holds it
+        with f:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -188,8 +250,8 @@ class RunDir:
                 f.seek(0)
                 holder = f.read().strip() or "another process"
                 raise RunLockedError(
-                    f"run {self.name} is being trained by {holder}; wait for it to finish "
-                    "(a killed process releases the lock by itself)"
+                    f"run {self.name} is in use: trained by {holder}, or read by `capcli evaluate`; wait for it "
+                    "to finish (a killed process releases the lock by itself)"
                 ) from None
             f.seek(0)
             f.truncate()
@@ -198,6 +260,27 @@ class RunDir:
             yield
         finally:
             f.close()
+
+    def eval_lock_path(self, split: str) -> Path:
+        return self.eval_dir / f".{split}.lock"
+
+    @contextmanager
+    def eval_lock(self, split: str) -> Iterator[None]:
+        """Hold (run, split) for ``capcli evaluate``: the split exclusively (two evaluates never both do the
+        work) and the run shared (``capcli train --force`` cannot clear it meanwhile). ``RunLockedError`` at once
+        when either is taken; ``OSError`` when the folder is not writable."""
+        self.eval_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.eval_lock_path(split), "a+") as split_file:
+            try:
+                fcntl.flock(split_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise RunLockedError(f"{self.name} split {split} is being evaluated by another process") from None
+            with open(self.lock_path, "r" if self.lock_path.exists() else "a+") as run_file:
+                try:
+                    fcntl.flock(run_file, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    raise RunLockedError(f"run {self.name} is being trained; evaluate it when it is done") from None
+                yield
 
 
 def write_config(path: str | Path, cfg: Any) -> None:
@@ -216,7 +299,7 @@ def find_runs(
     pattern = f"{experiment or '*'}/{env or '*'}/{arch or '*'}/seed_*"
     runs = []
     for path in root.glob(pattern):
-        if path.is_dir() and path.name.removeprefix("seed_").isdigit():
+        if path.is_dir() and path.name.removeprefix("seed_").isdigit() and path.name.isascii():
             runs.append(RunDir(path))
     return sorted(runs, key=lambda r: (r.experiment, r.env, r.arch, r.seed))
 
