@@ -66,7 +66,8 @@ def test_bench_peers_json_tiny_budget(capsys):
     out = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
     got = [o for o in out if "system" in o]
     assert [o["system"] for o in got] == systems
-    for o, row in zip(got, rows):
+    assert len(rows) == len(got)
+    for o in got:
         if o["status"] == "skipped":
             assert "pip install 'capcli[" in o["reason"]
             continue

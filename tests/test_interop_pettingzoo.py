@@ -8,11 +8,11 @@ import torch
 
 pytest.importorskip("pettingzoo", reason="optional extra: pip install 'capcli[pettingzoo]'")
 
-from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
+from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from capcli.envs import TeamResampler, make_env, training_teams  # noqa: E402
-from capcli.interop.pettingzoo import parallel_env  # noqa: E402
-from capcli.policies.features import Extra, actor_inputs  # noqa: E402
+from capcli.envs import TeamResampler, make_env, training_teams
+from capcli.interop.pettingzoo import parallel_env
+from capcli.policies.features import Extra, actor_inputs
 
 
 @pytest.fixture(autouse=True)
@@ -47,7 +47,7 @@ def test_steps_equal_capcli_env_with_training_team_redraws(name, arch):
         obs, _ = pz.reset() if episode else pz.reset(seed=seed)
         team = res.team
         ref_obs = ref.reset(team)
-        for t in range(ref.max_steps):
+        for _ in range(ref.max_steps):
             want = actor_inputs(extra, ref_obs, team, ref.cap_dim)[0]
             for i, agent in enumerate(pz.possible_agents):
                 np.testing.assert_array_equal(obs[agent]["observation"], want[i].numpy())

@@ -9,11 +9,11 @@ import torch
 
 pytest.importorskip("torchrl", reason="optional extra: pip install 'capcli[torchrl]'")
 
-from torchrl.envs.utils import check_env_specs  # noqa: E402
+from torchrl.envs.utils import check_env_specs
 
-from capcli.envs import TeamResampler, make_env  # noqa: E402
-from capcli.interop.torchrl import CapcliEnv, capcli_task  # noqa: E402
-from capcli.policies.features import Extra, actor_inputs  # noqa: E402
+from capcli.envs import TeamResampler, make_env
+from capcli.interop.torchrl import CapcliEnv, capcli_task
+from capcli.policies.features import Extra, actor_inputs
 
 
 @pytest.fixture(autouse=True)
@@ -51,8 +51,8 @@ def test_rollout_equals_capcli_env(name):
         torch.testing.assert_close(td["state"][:, t], x.reshape(B, -1), rtol=0, atol=0)
         r = ref.step(td["agents", "action"][:, t].contiguous())
         nxt = td["next"][:, t]
-        torch.testing.assert_close(nxt["agents", "observation"], actor_inputs(Extra.CAPABILITY, r.obs, team, ref.cap_dim),
-                                   rtol=0, atol=0)
+        want = actor_inputs(Extra.CAPABILITY, r.obs, team, ref.cap_dim)
+        torch.testing.assert_close(nxt["agents", "observation"], want, rtol=0, atol=0)
         torch.testing.assert_close(nxt["agents", "reward"], r.reward.view(B, 1, 1).expand(B, 4, 1), rtol=0, atol=0)
         assert torch.equal(nxt["done"].view(B), r.done) and torch.equal(nxt["terminated"].view(B), r.terminated)
         assert torch.equal(nxt["agents", "done"].view(B, 4), r.done.view(B, 1).expand(B, 4))
@@ -77,11 +77,9 @@ def test_benchmarl_mappo_two_iterations(tmp_path):
     config.loggers, config.create_json, config.evaluation, config.render = [], False, False, False
     config.checkpoint_at_end, config.save_folder = False, str(tmp_path)
     start = time.perf_counter()
-    exp = Experiment(task=capcli_task("hsn"), algorithm_config=MappoConfig.get_from_yaml(),
-                     model_config=MlpConfig(num_cells=[32], activation_class=torch.nn.Tanh, layer_class=torch.nn.Linear),
-                     critic_model_config=MlpConfig(num_cells=[32], activation_class=torch.nn.Tanh,
-                                                   layer_class=torch.nn.Linear),
-                     seed=0, config=config)
+    mlp = MlpConfig(num_cells=[32], activation_class=torch.nn.Tanh, layer_class=torch.nn.Linear)
+    exp = Experiment(task=capcli_task("hsn"), algorithm_config=MappoConfig.get_from_yaml(), model_config=mlp,
+                     critic_model_config=mlp, seed=0, config=config)
     exp.run()
     assert exp.n_iters_performed == 2 and exp.total_frames == 648
     assert time.perf_counter() - start < 60

@@ -21,8 +21,9 @@ import contextlib
 import io
 import json
 import math
-import os
 import multiprocessing as mp
+import os
+import queue as queue_mod
 import resource
 import time
 import traceback
@@ -43,7 +44,8 @@ observation. For scale: capcli's stochastic training-rollout return is -117 (CA(
 (CA+CC(GNN)) after 337k env steps and -98 / -66 after 2M."""
 
 SYSTEMS = ("capcli-ca_cc_gnn", "capcli-ca_mlp", "benchmarl-mappo-mlp", "benchmarl-mappo-gnn", "sb3-ppo")
-PEER_OF = {"benchmarl-mappo-mlp": "capcli-ca_mlp", "benchmarl-mappo-gnn": "capcli-ca_cc_gnn", "sb3-ppo": "capcli-ca_mlp"}
+PEER_OF = {"benchmarl-mappo-mlp": "capcli-ca_mlp", "benchmarl-mappo-gnn": "capcli-ca_cc_gnn",
+           "sb3-ppo": "capcli-ca_mlp"}
 """Which capcli system each peer is compared with (same observation, MLP with MLP, GNN with GNN)."""
 
 _NEEDS = {
@@ -365,7 +367,7 @@ def _child(queue, args) -> None:
     os.environ["TQDM_DISABLE"] = "1"  # before anything imports tqdm (BenchMARL's progress bar)
     try:
         queue.put(asdict(run_system(*args)))
-    except BaseException as err:  # noqa: BLE001
+    except BaseException as err:
         queue.put({"system": args[0], "status": "failed", "reason": f"{type(err).__name__}: {err}"})
 
 
@@ -386,12 +388,23 @@ def race(systems: Sequence[str] = SYSTEMS, seconds: float = 60.0, max_steps: int
             row = PeerRow(system, "skipped", reason=reason, target=target)
         else:
             queue = ctx.Queue()
-            proc = ctx.Process(target=_child, args=(queue, (system, seconds, max_steps, target, seed, eval_episodes, quick)))
+            args = (system, seconds, max_steps, target, seed, eval_episodes, quick)
+            proc = ctx.Process(target=_child, args=(queue, args))
             proc.start()
-            try:
-                got = queue.get(timeout=seconds * 20 + 300)
-            except Exception:  # noqa: BLE001
-                got = {"system": system, "status": "failed", "reason": "no result from the child process"}
+            got = None
+            deadline = time.monotonic() + seconds * 20 + 600
+            while got is None and time.monotonic() < deadline:
+                try:
+                    got = queue.get(timeout=1.0)
+                except queue_mod.Empty:
+                    if not proc.is_alive():  # died without a row (e.g. killed for memory)
+                        try:
+                            got = queue.get(timeout=1.0)
+                        except queue_mod.Empty:
+                            break
+            if got is None:
+                got = {"system": system, "status": "failed",
+                       "reason": f"no result from the child process (exit code {proc.exitcode})"}
             proc.join(timeout=30)
             if proc.is_alive():
                 proc.kill()
