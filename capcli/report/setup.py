@@ -240,7 +240,8 @@ def render_setups(setups: dict[str, EnvSetup]) -> str:
     add("arch settings", lambda s: ", ".join(f"{k.split('.', 1)[1]}={s.setup[k]}" for k in sorted(s.setup)
                                              if k.startswith("arch.")))
     add("seeds", lambda s: ", ".join(map(str, s.seeds)))
-    add("capcli version, git revision", lambda s: "; ".join(s.versions) + ", " + "; ".join(_short_rev(r) for r in s.revisions))
+    add("capcli version, git revision",
+        lambda s: "; ".join(s.versions) + ", " + "; ".join(_short_rev(r) for r in s.revisions))
     splits = sorted({sp for s in setups.values() for sp in s.evaluation}, key=lambda sp: list(SPLIT_TITLE).index(sp)
                     if sp in SPLIT_TITLE else 99)
     for split in splits:
