@@ -53,6 +53,9 @@ def test_ratios_and_return_at_equal_steps():
     peer = _row("sb3-ppo", [(1500, 3.0, -250.0), (3000, 6.0, -150.0)])
     assert peers.return_at(mine, 1500) == pytest.approx(-200.0)
     assert peers.return_at(mine, 4000) is None
+    assert peers.return_at(mine, 500) is None  # before the first evaluation, no start return
+    mine.start_return = -400.0
+    assert peers.return_at(mine, 500) == pytest.approx(-350.0)
     (r,) = peers.ratios([mine, peer])
     assert r["peer"] == "sb3-ppo" and r["env_steps_per_s"] == pytest.approx(20.0)
     assert r["wall_to_target"] == pytest.approx(30.0) and r["env_steps_to_target"] == pytest.approx(1.5)
@@ -94,3 +97,16 @@ def test_vs_vmas_bad_seconds():
 
     with pytest.raises(UserError, match="--seconds"):
         run_vmas_bench(json_lines=True, seconds=0)
+
+
+@pytest.mark.parametrize("module,extra", [("capcli.interop.torchrl", "torchrl"),
+                                          ("capcli.interop.pettingzoo", "pettingzoo")])
+def test_adapter_without_its_extra_says_what_to_install(monkeypatch, module, extra):
+    import importlib
+    import sys
+
+    monkeypatch.setitem(sys.modules, extra, None)  # as if the package were not installed
+    monkeypatch.delitem(sys.modules, module, raising=False)
+    with pytest.raises(UserError) as err:
+        importlib.import_module(module)
+    assert str(err.value) == f"{extra} is not installed: pip install 'capcli[{extra}]'"

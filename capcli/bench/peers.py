@@ -2,7 +2,7 @@
 
 Every system trains on the same env (HSN, 4 robots, the 5 training teams redrawn every 10
 episodes per env, as capcli trains), on the same machine, in one command: each system in a
-fresh child process of its own (one after another, one torch thread each), so peak memory is
+fresh child interpreter of its own (one after another, one torch thread each), so peak memory is
 its own and no system warms the caches of the next. Peers reach the env through the adapters
 (``capcli.interop.torchrl`` for BenchMARL, ``capcli.interop.pettingzoo`` + SuperSuit for SB3).
 
@@ -21,10 +21,10 @@ import contextlib
 import io
 import json
 import math
-import multiprocessing as mp
 import os
-import queue as queue_mod
 import resource
+import subprocess
+import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -363,52 +363,57 @@ def run_system(system: str, seconds: float, max_steps: int, target: float, seed:
     return row
 
 
-def _child(queue, args) -> None:
+_ROW_MARK = "CAPCLI_PEER_ROW "
+
+
+def _child_main() -> None:
+    """Entry of a race child: arguments as JSON on stdin, the row as one marked JSON line on stdout."""
     os.environ["TQDM_DISABLE"] = "1"  # before anything imports tqdm (BenchMARL's progress bar)
+    args = json.loads(sys.stdin.read())
     try:
-        queue.put(asdict(run_system(*args)))
+        row = asdict(run_system(**args))
     except BaseException as err:
-        queue.put({"system": args[0], "status": "failed", "reason": f"{type(err).__name__}: {err}"})
+        row = {"system": args["system"], "status": "failed", "reason": f"{type(err).__name__}: {err}"}
+    print(_ROW_MARK + json.dumps(row, default=float), flush=True)
+
+
+def _run_child(args: dict, timeout: float) -> dict:
+    """One system in a fresh interpreter (``python -c``: nothing of the caller's ``__main__`` is re-run)."""
+    code = "from capcli.bench.peers import _child_main; _child_main()"
+    try:
+        done = subprocess.run([sys.executable, "-c", code], input=json.dumps(args), stdout=subprocess.PIPE,
+                              text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"system": args["system"], "status": "failed", "reason": f"timed out after {timeout:.0f} s"}
+    for line in reversed(done.stdout.splitlines()):
+        if line.startswith(_ROW_MARK):
+            return json.loads(line[len(_ROW_MARK):])
+    return {"system": args["system"], "status": "failed",
+            "reason": f"no result from the child process (exit code {done.returncode})"}
 
 
 def race(systems: Sequence[str] = SYSTEMS, seconds: float = 60.0, max_steps: int = 10**9,
          target: float = DEFAULT_TARGET, seed: int = 0, eval_episodes: int = 4, quick: bool = False,
          on_row: Callable[[PeerRow], None] | None = None) -> list[PeerRow]:
-    """Each system in a fresh spawned child, one after another; skipped systems say why."""
+    """Each system in a fresh child interpreter, one after another; skipped systems say why."""
     unknown = [s for s in systems if s not in SYSTEMS]
     if unknown:
         raise UserError(f"unknown system(s) {unknown}; expected some of {list(SYSTEMS)}")
     if seconds <= 0 or max_steps < 1:
         raise UserError(f"--seconds must be > 0 and --max-steps >= 1, got {seconds} and {max_steps}")
-    ctx = mp.get_context("spawn")
     rows = []
     for system in systems:
         reason = missing_extra(system)
         if reason:
             row = PeerRow(system, "skipped", reason=reason, target=target)
         else:
-            queue = ctx.Queue()
-            args = (system, seconds, max_steps, target, seed, eval_episodes, quick)
-            proc = ctx.Process(target=_child, args=(queue, args))
-            proc.start()
-            got = None
-            deadline = time.monotonic() + seconds * 20 + 600
-            while got is None and time.monotonic() < deadline:
-                try:
-                    got = queue.get(timeout=1.0)
-                except queue_mod.Empty:
-                    if not proc.is_alive():  # died without a row (e.g. killed for memory)
-                        try:
-                            got = queue.get(timeout=1.0)
-                        except queue_mod.Empty:
-                            break
-            if got is None:
-                got = {"system": system, "status": "failed",
-                       "reason": f"no result from the child process (exit code {proc.exitcode})"}
-            proc.join(timeout=30)
-            if proc.is_alive():
-                proc.kill()
+            args = dict(system=system, seconds=seconds, max_steps=max_steps, target=target, seed=seed,
+                        eval_episodes=eval_episodes, quick=quick)
+            got = _run_child(args, timeout=seconds * 20 + 600)
             got["curve"] = [tuple(c) for c in got.get("curve", [])]
+            for k in ("best_return", "final_return"):
+                if got.get(k) is None:
+                    got.pop(k, None)
             row = PeerRow(**{k: v for k, v in got.items() if k in PeerRow.__dataclass_fields__})
         rows.append(row)
         if on_row is not None:
@@ -417,11 +422,17 @@ def race(systems: Sequence[str] = SYSTEMS, seconds: float = 60.0, max_steps: int
 
 
 def return_at(row: PeerRow, steps: int) -> float | None:
-    """The row's greedy return at ``steps`` env steps (linear between evaluations; None past its last)."""
+    """The row's greedy return at ``steps`` env steps: linear between evaluations, from the untrained
+    policy's return at 0 steps; None past its last evaluation (or before its first, with no start)."""
     curve = [(s, r) for s, _, r in row.curve]
     if not curve or steps > curve[-1][0]:
         return None
-    prev = (0, curve[0][1])
+    if row.start_return is None:
+        if steps < curve[0][0]:
+            return None
+        prev = curve[0]
+    else:
+        prev = (0, row.start_return)
     for s, r in curve:
         if s >= steps:
             if s == prev[0]:
