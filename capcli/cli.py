@@ -148,7 +148,12 @@ def train(
         from capcli.orchestration.config import user_config_override
 
         overrides.append(user_config_override(config_dir))
-    code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg)
+    try:
+        code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg)
+    except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
+        message = str(err) if str(err) else "interrupted; run the same command again to resume"
+        typer.echo(message, err=True)
+        raise typer.Exit(130) from None
     if code:
         raise typer.Exit(code)
 
@@ -275,6 +280,25 @@ def report(
 ) -> None:
     """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store."""
     from capcli.report import build_report
+    from capcli.report.load import resolve_experiment
 
-    out_dir = build_report(store=store, experiment=experiment, out=out)
+    target = out if out is not None else store / resolve_experiment(store, experiment) / "report"
+    if target.exists() and not target.is_dir():
+        raise UserError(f"--out {target} is a file; point --out at a folder (it is created if missing)")
+    existed = target.exists()
+    try:
+        out_dir = build_report(store=store, experiment=experiment, out=out)
+    except OSError as err:
+        if not existed:  # never leave a partial report folder behind
+            import shutil
+
+            shutil.rmtree(target, ignore_errors=True)
+        where = err.filename or target
+        import errno
+
+        if out is None and err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            raise UserError(f"the store {store} is read-only here (cannot write {where}); write the report "
+                            "elsewhere with --out DIR") from None
+        raise UserError(f"cannot write the report to {where}: {err.strerror or err}; nothing was left there"
+                        + ("" if out is None else " (choose another --out)")) from None
     typer.echo(f"report: {out_dir / 'REPORT.md'}")

@@ -53,12 +53,18 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
         capabilities=np.asarray(summary["capabilities"], dtype=np.float64),
     )
     title = _title(meta, summary)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=out.suffix, dir=out.parent)
-    os.close(fd)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=out.suffix, dir=out.parent)
+        os.close(fd)
+    except OSError as err:
+        raise UserError(f"cannot write {out}: {err.strerror or err} (in {err.filename or out.parent}); choose "
+                        "another --out") from None
     try:
         draw(meta.get("env", "hsn"), meta.get("world"), frames, title, Path(tmp), animate=out.suffix.lower() == ".gif")
         publish(Path(tmp), out)
+    except OSError as err:
+        raise UserError(f"cannot write {out}: {err.strerror or err}; choose another --out") from None
     finally:
         Path(tmp).unlink(missing_ok=True)
     return out

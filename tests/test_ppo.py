@@ -10,6 +10,7 @@ import torch
 
 from capcli.envs import make_env
 from capcli.envs.teams import training_teams
+from capcli.errors import UserError
 from capcli.orchestration.config import compose
 from capcli.orchestration.schema import TrainConfig
 from capcli.policies import act, load_actor
@@ -63,7 +64,9 @@ def test_checkpoints_logs_and_act(tmp_path, env, arch, advantage):
     files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
     events = [f for f in files if f.startswith("train/events.out.tfevents")]
     assert len(events) == 1  # TensorBoard
-    assert sorted(set(files) - set(events)) == ["checkpoints/final.pt", "checkpoints/latest.pt", "train/progress.csv"]
+    assert sorted(set(files) - set(events)) == ["checkpoints/final.pt", "checkpoints/final.pt.sha256",
+                                                "checkpoints/latest.pt", "checkpoints/latest.pt.sha256",
+                                                "run.json", "train/progress.csv"]  # run.json: checkpointed steps
     ckpt = load(tmp_path / "checkpoints" / "final.pt")  # weights_only: no pickled objects
     assert ckpt["meta"]["arch"] == arch and ckpt["meta"]["steps"] == 768 and ckpt["meta"]["team_size"] == 4
     assert set(ckpt["meta"]) >= {"arch", "env", "variant", "obs_dim", "cap_dim", "hidden", "team_size", "steps"}
@@ -150,8 +153,9 @@ def test_resume_refuses_another_setup(tmp_path):
 def test_bad_settings_are_named(tmp_path):
     with pytest.raises(ValueError, match="'gae' or 'nstep'"):
         train(tiny(total_steps=128, advantage="td"), RunDir(tmp_path / "a"))
-    with pytest.raises(ValueError, match="integers >= 1: num_minibatches=0"):
+    with pytest.raises(UserError, match="algo.num_minibatches must be >= 1, got 0"):  # at composition now
         train(tiny(total_steps=128, num_minibatches=0), RunDir(tmp_path / "d"))
+    assert not (tmp_path / "d").exists()
     with pytest.raises(ValueError, match="exceeds the rollout's num_envs x num_steps = 128 rows"):
         train(tiny(total_steps=128, num_minibatches=129), RunDir(tmp_path / "e"))
     cfg = tiny(total_steps=128)

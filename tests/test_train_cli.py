@@ -96,11 +96,11 @@ def test_failing_job_leaves_others_done_and_exits_nonzero(store):
 
 
 def test_failing_seed_among_good_ones(store):
-    result = train(store, "seed=0,1", "algo.learning_rate=-1.0")
+    result = train(store, "seed=0,1", "algo.learning_rate=1e12")  # passes the schema, diverges in training
     assert result.exit_code == 1
     assert all(r.status == "failed" for r in find_runs(store))
     record = find_runs(store)[0].read_run_json()
-    assert "learning rate" in record["error"].lower()
+    assert "non-finite" in record["error"] and "learning_rate" in record["error"]
     good = train(store, "seed=2")
     assert good.exit_code == 0
     assert RunDir(store / "smoke/hsn/ca_cc_gnn/seed_2").status == "done"

@@ -105,12 +105,14 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
     from capcli.envs.world import world_geometry
     from capcli.evaluation.rollout import rollout, summarise
     from capcli.policies import load_actor
+    from capcli.store.checksum import verify_checkpoint
     from capcli.store.episodes import EpisodeWriter
 
     start = time.perf_counter()
     device = torch.device(options.device)
     cfg = run.config()
     env_cfg = cfg["env"]
+    verify_checkpoint(run.final_checkpoint)  # a flipped bit must not become a result
     actor, _ = load_actor(run.final_checkpoint, device)
     world = world_geometry(run.env)
     n_episodes = len(sizes) * options.teams * options.episodes
@@ -149,6 +151,8 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
 
 def _skip_reason(run: Any, options: EvalOptions) -> str | None:
     status = run.status
+    if status == "corrupt" and (problem := run.checkpoint_problem()):
+        return problem
     if status != "done":
         return f"not finished (status {status}); finish it with `capcli train` first"
     if not run.final_checkpoint.is_file():
@@ -192,7 +196,10 @@ def evaluate_store(options: EvalOptions) -> int:
     todo = []
     for run in runs:
         reason = _skip_reason(run, options)
-        if reason is not None:
+        if reason is not None and reason.startswith("checkpoint "):  # a corrupt final checkpoint: an error
+            say(f"FAILED {run.name}: {reason}")
+            outcomes.append(Outcome(run.name, "failed", note=reason))
+        elif reason is not None:
             say(f"skip {run.name}: {reason}")
             outcomes.append(Outcome(run.name, "skipped", note=reason))
         elif run.eval_path(options.split).exists() and not options.force:
@@ -221,7 +228,14 @@ def evaluate_store(options: EvalOptions) -> int:
                     bar.advance(f"{run.name} size {size}: mean return {mean_return:.3f}")
 
                 try:
-                    outcome = evaluate_run(run, options, sizes, teams_by_env[run.env], on_size)
+                    outcome = _evaluate_locked(run, options, sizes, teams_by_env[run.env], on_size, say)
+                except UserError as err:
+                    say(f"FAILED {run.name}: {err}")
+                    outcome = Outcome(run.name, "failed", note=str(err))
+                except OSError as err:
+                    note = f"cannot write {err.filename or run.eval_dir}: {err.strerror or err}"
+                    say(f"FAILED {run.name}: {note}")
+                    outcome = Outcome(run.name, "failed", note=note)
                 except Exception as err:  # one broken run must not stop the others
                     say(f"FAILED {run.name}: {type(err).__name__}: {err}")
                     outcome = Outcome(run.name, "failed", note=f"{type(err).__name__}: {err}")
@@ -230,6 +244,22 @@ def evaluate_store(options: EvalOptions) -> int:
         torch.set_num_threads(threads)
     _print_table(options.split, outcomes, options.store)
     return 1 if any(o.status == "failed" for o in outcomes) else 0
+
+
+def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: dict[int, Any],
+                     on_size: Callable[[int, float], None], say: Callable[[str], None]) -> Outcome:
+    """``evaluate_run`` holding the run (shared) and its split (exclusive): a second evaluate of the same
+    split is skipped, and ``train --force`` cannot clear the run meanwhile."""
+    from capcli.store.runs import RunLockedError
+
+    try:
+        with run.eval_lock(options.split):
+            if run.eval_path(options.split).exists() and not options.force:  # written while we waited
+                return _kept(run.name, run.eval_path(options.split), say)
+            return evaluate_run(run, options, sizes, teams, on_size)
+    except RunLockedError as err:
+        say(f"skip {run.name}: {err}")
+        return Outcome(run.name, "skipped", note=str(err))
 
 
 class _Bar:

@@ -113,7 +113,15 @@ def compose(overrides: Sequence[str] = ()) -> TrainConfig:
             cfg = hydra_compose(config_name="config", overrides=list(overrides))
     except (HydraException, OmegaConfBaseException) as err:
         raise UserError(describe_config_error(err, _user_dirs(overrides))) from None
-    return to_train_config(cfg)
+    return checked_train_config(cfg)
+
+
+def checked_train_config(cfg: DictConfig | dict[str, Any]) -> TrainConfig:
+    """``to_train_config``, with the schema's value checks (``__post_init__``) as a ``UserError``."""
+    try:
+        return to_train_config(cfg)
+    except ValueError as err:
+        raise UserError(f"bad configuration: {err}") from None
 
 
 def describe_config_error(err: BaseException, user_dirs: Sequence[Path] = ()) -> str:

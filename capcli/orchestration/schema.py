@@ -4,12 +4,30 @@ The defaults live here, and only here: a group option's YAML holds only what it 
 
 Hydra validates every composed config against these (structured configs), so a typo or a wrong
 type fails at composition and names the key. ``TrainConfig`` is what ``ppo.train`` receives.
+
+Values are checked by each dataclass's ``__post_init__`` (names that become store folders, budgets,
+coefficients, seed). Hydra's structured configs do not call it (OmegaConf builds a DictConfig from
+the class), so ``config.to_train_config`` instantiates the dataclasses right after composition:
+``config.compose``, the sweep's up-front validation and its task all go through it before any
+file or lock exists; Python code that builds ``TrainConfig(...)`` gets the same checks.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional
+
+from capcli.store.runs import check_name
+
+
+def _check(ok: bool, key: str, rule: str, value: object) -> None:
+    if not ok:
+        raise ValueError(f"{key} must be {rule}, got {value!r}")
+
+
+def _finite(x: float) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
 
 
 @dataclass
@@ -29,6 +47,13 @@ class EnvConfig:
     paper_total_steps: int = 20_000_000
     """The paper's training budget for this env (used by experiment=paper)."""
 
+    def __post_init__(self) -> None:
+        check_name("env.name", self.name)
+        _check(self.team_size >= 1, "env.team_size", ">= 1", self.team_size)
+        _check(self.comm_radius is None or (_finite(self.comm_radius) and self.comm_radius > 0),
+               "env.comm_radius", "null or a finite number > 0", self.comm_radius)
+        _check(self.paper_total_steps >= 1, "env.paper_total_steps", ">= 1", self.paper_total_steps)
+
 
 @dataclass
 class ArchConfig:
@@ -40,6 +65,10 @@ class ArchConfig:
     """Width of every hidden layer."""
     aggregation: str = "paper"
     """GNN message aggregation: 'paper' (phi per node, self term, outer ReLU) or 'reference' (the authors' code)."""
+
+    def __post_init__(self) -> None:
+        check_name("arch.name", self.name)
+        _check(self.hidden >= 1, "arch.hidden", ">= 1", self.hidden)
 
 
 @dataclass
@@ -99,6 +128,25 @@ class AlgoConfig:
     log_stdout: bool = False
     """Also print SB3's log table to stdout (off: the CLI draws a progress bar)."""
 
+    def __post_init__(self) -> None:
+        """Reject budgets and coefficients that would train nonsense (every composed config passes here)."""
+        for key in ("total_steps", "num_envs", "num_steps", "nstep", "target_update_every", "update_epochs",
+                    "num_minibatches", "resample_every", "checkpoint_every", "log_every"):
+            _check(getattr(self, key) >= 1, f"algo.{key}", ">= 1", getattr(self, key))
+        _check(_finite(self.gamma) and 0 < self.gamma <= 1, "algo.gamma", "in (0, 1]", self.gamma)
+        _check(_finite(self.gae_lambda) and 0 <= self.gae_lambda <= 1, "algo.gae_lambda", "in [0, 1]",
+               self.gae_lambda)
+        _check(_finite(self.clip_coef) and self.clip_coef > 0, "algo.clip_coef", "a finite number > 0",
+               self.clip_coef)
+        _check(_finite(self.learning_rate) and self.learning_rate > 0, "algo.learning_rate",
+               "a finite number > 0", self.learning_rate)
+        _check(_finite(self.adam_eps) and self.adam_eps > 0, "algo.adam_eps", "a finite number > 0", self.adam_eps)
+        for key in ("ent_coef", "vf_coef"):
+            _check(_finite(getattr(self, key)) and getattr(self, key) >= 0, f"algo.{key}", "a finite number >= 0",
+                   getattr(self, key))
+        _check(not math.isnan(self.max_grad_norm) and self.max_grad_norm > 0, "algo.max_grad_norm", "> 0",
+               self.max_grad_norm)
+
 
 @dataclass
 class ExperimentConfig:
@@ -108,6 +156,9 @@ class ExperimentConfig:
     """Folder under the store root that holds this experiment's runs."""
     description: str = ""
     """One line for humans."""
+
+    def __post_init__(self) -> None:
+        check_name("experiment.name", self.name)
 
 
 @dataclass
@@ -134,3 +185,7 @@ class TrainConfig:
     env and the small networks stall on intra-op parallelism; scale out with parallel jobs instead."""
     force: bool = False
     """Retrain from scratch even if the run is done (set by ``capcli train --force``)."""
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.seed, int) and 0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)", self.seed)
+        _check(self.torch_threads >= 0, "torch_threads", ">= 0", self.torch_threads)

@@ -23,7 +23,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from capcli.errors import UserError
-from capcli.orchestration.config import compose, conf_dir, describe_config_error, to_train_config
+from capcli.orchestration.config import checked_train_config, compose, conf_dir, describe_config_error
 from capcli.orchestration.progress import TrainProgress
 from capcli.orchestration.schema import TrainConfig
 from capcli.provenance import versions
@@ -60,6 +60,14 @@ def _clear_run(run: RunDir) -> None:
         f.unlink(missing_ok=True)
 
 
+class TrainInterrupted(KeyboardInterrupt):
+    """Ctrl-C during training: the run is left resumable at its last checkpoint (``steps``)."""
+
+    def __init__(self, steps: int):
+        super().__init__(f"interrupted at step {steps}; run the same command again to resume")
+        self.steps = steps
+
+
 def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None) -> dict[str, Any]:
     """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure."""
     run = run_dir_for(cfg)
@@ -79,12 +87,19 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 _clear_run(run)
                 record = {}
             new_config = asdict(cfg)
+            if (record and record.get("status") != "done" and not run.latest_checkpoint.exists()
+                    and run.config_path.exists() and _config_diff(run.config(), new_config)):
+                _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
+                record = {}
             if record and run.config_path.exists():
                 diffs = _config_diff(run.config(), new_config)
                 if diffs:
                     outcome["error"] = (f"this run exists with a different config ({'; '.join(diffs[:4])}); "
                                         "retrain it with --force or use another experiment name")
                     return outcome
+            if record.get("status") == "done" and (problem := run.checkpoint_problem()):
+                outcome["error"] = problem
+                return outcome
             if record.get("status") == "done":
                 outcome.update(status="skipped", steps=record.get("steps", 0),
                                error="already done", **{"return": record.get("return", float("nan"))})
@@ -95,12 +110,16 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 outcome["error"] = problem
                 return outcome
             write_config(run.path, cfg)
-            run.write_status("running", started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), pid=os.getpid(),
-                             resumed=resumed, error="", **versions())
+            run.write_status("running", drop=("traceback", "finished"), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                             pid=os.getpid(), resumed=resumed, error="", **versions())
             try:
                 from capcli import ppo
 
                 result = ppo.train(cfg, run, on_progress=on_progress)
+            except KeyboardInterrupt:
+                steps = _checkpointed_steps(run)
+                run.write_status("interrupted", steps=steps, wall_s=time.time() - started)
+                raise TrainInterrupted(steps) from None
             except Exception as err:  # the run's own failure: record it, let the sweep go on
                 tail = traceback.format_exc(limit=8)
                 message = f"{type(err).__name__}: {err}"
@@ -120,10 +139,23 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
         return outcome
 
 
+def _checkpointed_steps(run: RunDir) -> int:
+    try:
+        steps = run.read_run_json().get("steps", 0)
+    except UserError:
+        return 0
+    return steps if run.latest_checkpoint.exists() else 0
+
+
 def _unreadable_checkpoint(path: Path) -> str:
-    """'' if ``path`` loads as a state dict, else why not (the run is failed, never silently retrained)."""
+    """'' if ``path`` matches its checksum and loads as a state dict, else why not (the run is failed, never
+    silently retrained)."""
     import torch
 
+    from capcli.store.checksum import checkpoint_problem
+
+    if problem := checkpoint_problem(path):
+        return problem
     try:
         torch.load(path, weights_only=True, map_location="cpu")
     except Exception as err:
@@ -141,8 +173,13 @@ def _launcher_is_in_process() -> bool:
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 def train_job(cfg: DictConfig) -> dict[str, Any]:
-    """Hydra's task: one combination of the sweep."""
-    train_cfg = to_train_config(cfg)
+    """Hydra's task: one combination of the sweep. Never raises for a run's own failure or a full disk."""
+    result_path = Path(HydraConfig.get().runtime.output_dir) / "result.json"
+    try:
+        train_cfg = checked_train_config(cfg)  # before any file or lock of the run exists
+    except UserError as err:
+        return _record_result(result_path, {"run": "?", "status": "failed", "steps": 0, "return": float("nan"),
+                                            "wall_s": 0.0, "error": str(err)})
     if train_cfg.torch_threads > 0:
         import torch
 
@@ -151,7 +188,20 @@ def train_job(cfg: DictConfig) -> dict[str, Any]:
     progress = TrainProgress(run.name, rich=_launcher_is_in_process())
     with progress:
         outcome = progress.finish(train_run(train_cfg, on_progress=progress.update))
-    atomic_write_json(Path(HydraConfig.get().runtime.output_dir) / "result.json", outcome)
+    return _record_result(result_path, outcome)
+
+
+_IN_PROCESS_RESULTS: list[dict[str, Any]] = []
+"""Outcomes of in-process jobs whose result.json could not be written (a full disk)."""
+
+
+def _record_result(path: Path, outcome: dict[str, Any]) -> dict[str, Any]:
+    try:
+        atomic_write_json(path, outcome)
+    except OSError as err:
+        print(f"error: cannot write {path} ({err.strerror or err}); the run's outcome is in the table below "
+              "when the job ran in this process", file=sys.stderr)
+        _IN_PROCESS_RESULTS.append(outcome)
     return outcome
 
 
@@ -224,8 +274,9 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         argv.append("force=true")
     if multirun:
         argv.insert(0, "--multirun")
+    _IN_PROCESS_RESULTS.clear()
     code = _call_hydra(argv)
-    outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))]
+    outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))] + _IN_PROCESS_RESULTS
     if code and not outcomes:
         raise UserError("Hydra could not launch the jobs (its message is above); no run was started")
     missing = len(jobs) - len(outcomes)

@@ -15,7 +15,7 @@ import torch
 from capcli.orchestration.schema import TrainConfig
 from capcli.ppo.parts import Parts
 from capcli.ppo.rollout import EpisodeStats
-from capcli.store.atomic import atomic_torch_save
+from capcli.store.checksum import verify_checkpoint, write_checked
 
 
 def config_dict(cfg: TrainConfig) -> dict:
@@ -75,11 +75,17 @@ def restore(ckpt: dict, parts: Parts, cfg: TrainConfig, stats: EpisodeStats) -> 
 
 
 def save(state: dict, path: Path) -> None:
-    """Write a checkpoint atomically (a reader never sees half a file)."""
-    atomic_torch_save(state, path)
+    """Write a checkpoint atomically (a reader never sees half a file), with its sha256 sidecar."""
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_checked(path, buffer.getvalue())
 
 
 def load(path: Path, device: torch.device) -> dict:
+    """A checkpoint, after checking it against its checksum (``CorruptCheckpointError`` names the file)."""
+    verify_checkpoint(path)
     return torch.load(path, map_location=device, weights_only=True)
 
 

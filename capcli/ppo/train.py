@@ -37,6 +37,23 @@ from capcli.ppo.rollout import EpisodeStats, Rollout, collect
 from capcli.store.runs import RunDir
 
 
+class NonFiniteError(FloatingPointError):
+    """A loss, gradient norm or weight became NaN or Inf: the run fails at once, never ``done``."""
+
+
+def check_finite(parts: Parts, losses: dict[str, float], steps: int) -> None:
+    """Raise ``NonFiniteError`` naming the step and the quantity if the update left anything non-finite."""
+    bad = [name for name, value in losses.items() if name != "explained_variance" and not math.isfinite(value)]
+    for name, net in (("actor", parts.actor), ("critic", parts.critic)):
+        if not bool(torch.stack([p.detach().abs().sum() for p in net.parameters()]).isfinite().all()):
+            bad.append(f"{name} weights")
+    if bad:
+        raise NonFiniteError(
+            f"non-finite {', '.join(bad)} at step {steps} (update ending there); the run is failed, not done. "
+            "Lower algo.learning_rate or check the coefficients"
+        )
+
+
 @dataclass
 class TrainResult:
     steps: int
@@ -162,6 +179,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | N
             t2 = time.perf_counter()
             steps += steps_per_update
             updates += 1
+            check_finite(parts, losses, steps)
             session_steps += steps_per_update
             if algo.advantage == "nstep" and updates % algo.target_update_every == 0:
                 parts.target_critic.load_state_dict(parts.critic.state_dict())
@@ -174,6 +192,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | N
                 log(logger, timing, episodes, losses)
             if steps // algo.checkpoint_every > (steps - steps_per_update) // algo.checkpoint_every:
                 ckpt.save(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates), run.latest_checkpoint)
+                run.write_status("running", steps=steps, updates=updates)  # what a resume would start from
             if on_progress is not None:
                 on_progress({"steps": steps, "total_steps": algo.total_steps, "sps": sps,
                              "ep_return_mean": episodes.get("return", float("nan")), "updates": updates})

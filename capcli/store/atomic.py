@@ -23,12 +23,70 @@ def publish(tmp: str | Path, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
+def temp_prefix(path: str | Path) -> str:
+    """Prefix of the temporary siblings of ``path`` this process writes: ``.<name>.<host>~<pid>.`` so the
+    next writer can tell a dead writer's leftovers from a live one's."""
+    import socket
+
+    return f".{Path(path).name}.{socket.gethostname()}~{os.getpid()}."
+
+
+LEGACY_TEMP_AGE_S = 600.0
+"""A temporary file without a writer's pid (written before pids were in the name) is stale after this."""
+
+
+def remove_stale_temps(path: str | Path) -> list[Path]:
+    """Remove the temporary siblings of ``path`` (``.<name>.*.tmp``) whose writer is dead: a process of this
+    host that no longer exists, or a nameless one older than ``LEGACY_TEMP_AGE_S``. Returns what was removed."""
+    import socket
+    import time
+
+    path = Path(path)
+    host, removed = socket.gethostname(), []
+    try:
+        candidates = list(path.parent.glob(f".{glob_escape(path.name)}.*.tmp"))
+    except OSError:
+        return removed
+    for tmp in candidates:
+        owner = tmp.name[len(path.name) + 2:].rsplit(".", 2)[0]
+        who, sep, pid = owner.rpartition("~")
+        try:
+            if sep and pid.isdigit():
+                if who != host or _alive(int(pid)):
+                    continue
+            elif time.time() - tmp.stat().st_mtime < LEGACY_TEMP_AGE_S:
+                continue
+            tmp.unlink()
+            removed.append(tmp)
+        except OSError:
+            continue
+    return removed
+
+
+def glob_escape(name: str) -> str:
+    import glob
+
+    return glob.escape(name)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
-    """Open a temporary sibling of ``path``; on clean exit it replaces ``path``, on error it is removed."""
+    """Open a temporary sibling of ``path``; on clean exit it replaces ``path``, on error it is removed.
+    Leftovers of dead writers of ``path`` are removed first (``remove_stale_temps``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode) as f:
             yield f

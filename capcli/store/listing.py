@@ -28,9 +28,14 @@ def print_runs(store: Path) -> None:
         except CorruptRunError as err:
             record = {"error": str(err)}
         note = record.get("error", "") if status in ("failed", "corrupt") else ""
+        if status == "corrupt" and not note:
+            note = run.checkpoint_problem()
         if status == "interrupted":
-            note = "resumes on the next capcli train"
-        rows.append((run.experiment, run.env, run.arch, str(run.seed), status, f"{int(record.get('steps') or 0):,}",
+            note = "resumes from its last checkpoint on the next capcli train"
+        steps = record.get("steps")
+        if not isinstance(steps, int) or isinstance(steps, bool):
+            steps = 0
+        rows.append((run.experiment, run.env, run.arch, str(run.seed), status, f"{steps:,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
     print_table(
         f"runs in {store}",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -61,7 +62,7 @@ class _Reader:
             if size < 2 * len(MCAP_MAGIC) or self.file.read() != MCAP_MAGIC:
                 raise EpisodeFileError(self.path, "it does not end with the MCAP magic bytes")
             self.file.seek(0)
-            self.reader = make_reader(self.file)
+            self.reader = make_reader(self.file, validate_crcs=True)
             self.summary = self.reader.get_summary()
             if self.summary is None:
                 raise EpisodeFileError(self.path, "it has no summary section")
@@ -109,11 +110,22 @@ class _Reader:
                     continue
                 self.file.seek(index.chunk_start_offset + 1 + 8)  # past the record's opcode and length
                 chunk = Chunk.read(ReadDataStream(self.file))
-                data = (
-                    zstandard.decompress(chunk.data, chunk.uncompressed_size)
-                    if chunk.compression == "zstd"
-                    else chunk.data
-                )
+                try:
+                    data = (
+                        zstandard.decompress(chunk.data, chunk.uncompressed_size)
+                        if chunk.compression == "zstd"
+                        else chunk.data
+                    )
+                except zstandard.ZstdError as err:
+                    raise EpisodeFileError(
+                        self.path, f"the chunk at byte {index.chunk_start_offset} does not decompress ({err})"
+                    ) from None
+                if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+                    raise EpisodeFileError(
+                        self.path,
+                        f"the chunk at byte {index.chunk_start_offset} fails its CRC check (stored "
+                        f"{chunk.uncompressed_crc:08x}, computed {zlib.crc32(data):08x})",
+                    )
                 out += _chunk_messages(data, ids)
         except _read_errors() as err:
             raise EpisodeFileError(self.path, f"{type(err).__name__}: {err}") from None

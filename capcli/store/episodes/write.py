@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from capcli import __version__
-from capcli.store.atomic import publish
+from capcli.store.atomic import publish, remove_stale_temps, temp_prefix
 from capcli.store.episodes.format import (
     CHUNK_SIZE,
     EPISODE_SCHEMA,
@@ -56,7 +56,8 @@ class EpisodeWriter:
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        remove_stale_temps(self.path)  # a killed writer's leftovers, never a live one's
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(self.path), suffix=".tmp", dir=self.path.parent)
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
         self._closed = False

@@ -1,0 +1,87 @@
+"""Checksums of checkpoints: a ``<file>.sha256`` sidecar written with every checkpoint, verified on load.
+
+The sidecar holds the sha256 of the new file and of the one it replaces (the first line is the
+new one). It is published just before the checkpoint itself, so a crash between the two renames
+leaves a file whose digest is still listed. A checkpoint without a sidecar (written before
+sidecars existed) is checked by its zip CRCs instead. Only hashlib and zipfile: no torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import zipfile
+from pathlib import Path
+
+from capcli.errors import UserError
+from capcli.store.atomic import atomic_open, atomic_write_text
+
+SUFFIX = ".sha256"
+
+
+class CorruptCheckpointError(UserError):
+    """A checkpoint that is missing, cut short or altered since it was written."""
+
+
+def sidecar(path: str | Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + SUFFIX)
+
+
+def _digest_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _listed(path: Path) -> list[str]:
+    return [line.split()[0] for line in sidecar(path).read_text().splitlines() if line.strip()]
+
+
+def write_checked(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically with its sha256 sidecar."""
+    path = Path(path)
+    digest = hashlib.sha256(data).hexdigest()
+    previous: list[str] = []
+    try:
+        previous = _listed(path)[:1]
+    except (OSError, IndexError):
+        pass
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+        lines = [f"{digest}  {path.name}"] + [f"{d}  {path.name} (previous)" for d in previous if d != digest]
+        atomic_write_text(sidecar(path), "\n".join(lines) + "\n")
+
+
+def checkpoint_problem(path: str | Path) -> str:
+    """'' when ``path`` is intact, else what is wrong with it (naming the file and what to do)."""
+    path = Path(path)
+    fix = "retrain the run with `capcli train --force` (or delete the file to resume from scratch)"
+    if not path.is_file():
+        return f"checkpoint {path} does not exist; {fix}"
+    try:
+        if sidecar(path).is_file():
+            listed = _listed(path)
+            actual = _digest_file(path)
+            if actual not in listed:
+                return (f"checkpoint {path} does not match its checksum in {sidecar(path).name} "
+                        f"(sha256 {actual[:12]}..., expected {listed[0][:12] if listed else '?'}...): it is "
+                        f"corrupt; {fix}")
+            return ""
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+        if bad is not None:
+            return f"checkpoint {path} is corrupt (member {bad} fails its CRC); {fix}"
+    except zipfile.BadZipFile as err:
+        return f"checkpoint {path} is truncated or corrupt ({err}); {fix}"
+    except OSError as err:
+        return f"checkpoint {path} cannot be read ({err.strerror or err}); {fix}"
+    return ""
+
+
+def verify_checkpoint(path: str | Path) -> None:
+    """Raise ``CorruptCheckpointError`` unless ``path`` is intact."""
+    problem = checkpoint_problem(path)
+    if problem:
+        raise CorruptCheckpointError(problem)
