@@ -180,12 +180,20 @@ def bench_env(
     ),
     quick: bool = typer.Option(False, "--quick",
                                help="A reading in about 10 s: one thread, batch sizes 1 and 1024."),
+    vs_vmas: bool = typer.Option(False, "--vs-vmas", help="HSN and HMT against VMAS navigation (4 agents) at "
+                                 "each batch size, 1 thread, with the ratios (extra capcli[vmas])."),
 ) -> None:
     """Env steps per second with random actions, per env and batch size (says up front how long it runs)."""
     from capcli.bench.env import BATCH_SIZES, QUICK, run_env_bench
 
     sizes = _csv_ints(batch_sizes, "--batch-sizes")
     default_sizes, default_seconds = (QUICK["batch_sizes"], QUICK["seconds"]) if quick else (BATCH_SIZES, 1.0)
+    if vs_vmas:
+        from capcli.bench.vmas import run_vmas_bench
+
+        run_vmas_bench(json_lines=json_lines, seconds=default_seconds if seconds is None else seconds,
+                       batch_sizes=tuple(sizes) if sizes else default_sizes)
+        return
     run_env_bench(json_lines=json_lines, seconds=default_seconds if seconds is None else seconds,
                   batch_sizes=tuple(sizes) if sizes else default_sizes, quick=quick)
 
@@ -203,6 +211,30 @@ def bench_train(
     from capcli.bench.train import run_train_bench
 
     run_train_bench(json_lines=json_lines, updates=updates, overrides=overrides or [])
+
+
+@bench_app.command("peers")
+@user_errors
+def bench_peers(
+    json_lines: bool = typer.Option(False, "--json", help="One JSON object per system, then one per ratio."),
+    seconds: float = typer.Option(60.0, help="Training wall time per system (setup and evaluation excluded)."),
+    max_steps: int = typer.Option(10**9, "--max-steps", help="At most this many env steps per system."),
+    target: Optional[float] = typer.Option(None, help="Greedy training-teams return to time (default -200)."),
+    systems: Optional[str] = typer.Option(
+        None, "--systems", help="Comma-separated subset (default all): capcli-ca_cc_gnn, capcli-ca_mlp, "
+        "benchmarl-mappo-mlp, benchmarl-mappo-gnn, sb3-ppo."
+    ),
+    seed: int = typer.Option(0, help="Seed of every system."),
+    quick: bool = typer.Option(False, "--quick", help="Tiny peer batches (for tests)."),
+) -> None:
+    """Race capcli's PPO against BenchMARL MAPPO and SB3 PPO on HSN; skips a peer whose extra is missing."""
+    from capcli.bench.peers import DEFAULT_TARGET, run_peers_bench
+
+    run_peers_bench(
+        json_lines=json_lines, seconds=seconds, max_steps=max_steps,
+        target=DEFAULT_TARGET if target is None else target,
+        systems=[s.strip() for s in systems.split(",") if s.strip()] if systems else None, seed=seed, quick=quick,
+    )
 
 
 # --- evaluate / replay / store -----------------------------------------------------------
