@@ -254,6 +254,8 @@ def evaluate(
     split_seed: int = typer.Option(2023, "--split-seed", help="Seed of the split's teams (same for every run)."),
     stochastic: bool = typer.Option(False, "--stochastic", help="Sample actions instead of greedy."),
     scene: str = typer.Option("first", "--scene", help="Foxglove scene for: first (episode of each team), all, none."),
+    steps: str = typer.Option("all", "--steps", help="Per-step /state for: all episodes, first (of each team), none. "
+                              "Summaries are always complete; first writes ~10x faster."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing episode files."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
@@ -262,7 +264,7 @@ def evaluate(
     options = EvalOptions(
         split=split, store=store, experiment=experiment, env=env, arch=arch,
         sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
-        stochastic=stochastic, scene=scene, force=force,
+        stochastic=stochastic, scene=scene, steps=steps, force=force,
     )
     if evaluate_store(options) != 0:
         raise typer.Exit(1)

@@ -282,3 +282,25 @@ def test_truncated_file_reported_by_name_and_repaired_via_cli(store: Path) -> No
     repaired = read_episodes([path.with_suffix(".repaired.mcap")])
     assert 0 < len(repaired) < 18 and list(repaired["episode_index"]) == list(range(len(repaired)))
     assert json.loads(json.dumps(repaired["return"].tolist()))
+
+
+def test_steps_first_keeps_every_summary_but_states_of_first_episodes_only(store: Path):
+    assert _eval(store, steps="all", env="hmt") == 0
+    run = RunDir.of(store, "t", "hmt", "ca_cc_gnn", 0)
+    full = run.eval_path("new-teams")
+    full_size, full_summaries = full.stat().st_size, read_summaries(full)
+    assert _eval(store, steps="first", env="hmt", force=True) == 0
+    slim = run.eval_path("new-teams")
+    summaries = read_summaries(slim)
+    assert [s["return"] for s in summaries] == [s["return"] for s in full_summaries]  # same numbers
+    assert read_metadata(slim)["per_step"] == "first"
+    episodes = SMALL["episodes"]
+    first = [s["episode_index"] for s in summaries if s["episode_index"] % episodes == 0]
+    assert len(list(iter_steps(slim, first[0]))) == summaries[first[0]]["steps"] + 1
+    assert list(iter_steps(slim, first[0] + 1)) == []  # not the first of its team: summary only
+    assert slim.stat().st_size < full_size
+    result = CliRunner().invoke(app, ["replay", str(run.path), "--split", "new-teams", "--episode",
+                                      str(first[0] + 1), "--out", str(store / "x.png")])
+    assert result.exit_code != 0 and "has no per-step record" in result.output
+    with pytest.raises(UserError, match="unknown --steps 'some'"):
+        _eval(store, steps="some")

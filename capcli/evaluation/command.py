@@ -45,6 +45,9 @@ class EvalOptions:
     stochastic: bool = False
     scene: str = "first"
     """Foxglove ``/scene`` for the first episode of each team, all episodes, or none."""
+    steps: str = "all"
+    """Per-step ``/state`` (and scene) for all episodes, the first of each team, or none. Writing the
+    steps is most of an evaluation's time; the summaries, which the report reads, are always complete."""
     force: bool = False
     device: str = "cpu"
     threads: int = 1
@@ -80,6 +83,8 @@ def _check(options: EvalOptions) -> list[int] | None:
         raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(study.ARCHS)}")
     if options.scene not in SCENES:
         raise UserError(f"unknown --scene {options.scene!r}; expected one of {', '.join(SCENES)}")
+    if options.steps not in SCENES:
+        raise UserError(f"unknown --steps {options.steps!r}; expected one of {', '.join(SCENES)}")
     if options.teams < 1 or options.episodes < 1:
         raise UserError(f"--teams and --episodes must be >= 1, got {options.teams} and {options.episodes}")
     sizes = list(options.sizes) if options.sizes else list(study.TEAM_SIZES[options.split])
@@ -120,7 +125,7 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
         "experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": str(run.seed),
         "split": options.split, "split_seed": str(options.split_seed), "sizes": sizes,
         "episodes_per_team": str(options.episodes), "num_episodes": str(n_episodes),
-        "stochastic": options.stochastic, "config": cfg, "world": world,
+        "stochastic": options.stochastic, "per_step": options.steps, "config": cfg, "world": world,
         "env_seeds": {str(s): env_seed(options.split_seed, options.split, s) for s in sizes},
         "teams": {str(s): {"capabilities": t.capabilities.tolist(), "ids": t.ids.tolist()} for s, t in teams.items()},
         "new_robots": NEW_ROBOT_RANGES.get(run.env, ""),
@@ -140,8 +145,10 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
             result = rollout(env, actor, team, greedy=not options.stochastic, generator=generator)
             summaries = summarise(run.env, result, team.to("cpu"), env.max_steps, options.split, options.episodes)
             index = torch.arange(team.num_envs) % options.episodes
-            scenes = {"first": index == 0, "all": index >= 0, "none": index < 0}[options.scene].tolist()
-            writer.write_batch(summaries, result.episode_steps(), scenes)
+            chosen = {"first": index == 0, "all": index >= 0, "none": index < 0}
+            scenes, kept = chosen[options.scene].tolist(), chosen[options.steps].tolist()
+            steps = [s if keep else None for s, keep in zip(result.episode_steps(), kept)]
+            writer.write_batch(summaries, steps, scenes)
             size_returns = [s["return"] for s in summaries]
             returns += size_returns
             on_size(size, float(np.mean(size_returns)))

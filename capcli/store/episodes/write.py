@@ -95,10 +95,11 @@ class EpisodeWriter:
     def write_batch(
         self,
         summaries: Sequence[dict[str, Any]],
-        steps: Sequence[EpisodeSteps] | None = None,
+        steps: Sequence[EpisodeSteps | None] | None = None,
         scenes: Sequence[bool] | None = None,
     ) -> None:
-        """Append episodes: ``summaries[i]`` and optionally its ``steps[i]`` (``scenes[i]``: draw it)."""
+        """Append episodes: ``summaries[i]`` and optionally its ``steps[i]`` (None: summary only;
+        ``scenes[i]``: draw it)."""
         if steps is not None and len(steps) != len(summaries):
             raise ValueError(f"got {len(summaries)} summaries but {len(steps)} step records")
         records = []
@@ -111,7 +112,7 @@ class EpisodeWriter:
                 log_time_start=start,
                 log_time_end=start + length * self.step_ns,
             )
-            if steps is not None:
+            if steps is not None and steps[i] is not None:
                 if steps[i].length != length:
                     raise ValueError(
                         f"episode {self.num_episodes}: summary says {length} steps, record has {steps[i].length}"
