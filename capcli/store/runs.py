@@ -222,8 +222,22 @@ class RunDir:
         return OmegaConf.to_container(OmegaConf.load(self.config_path), resolve=False)  # type: ignore[return-value]
 
     # --- lock ------------------------------------------------------------------------
+    @property
+    def lease_path(self) -> Path:
+        return self.path / ".lease"
+
+    def lock_kind(self) -> str:
+        """'flock' on a local disk, 'lease' on a network file system (``capcli.store.nfs_lock.lock_kind``)."""
+        from capcli.store.nfs_lock import lock_kind
+
+        return lock_kind(self.path if self.path.exists() else self.path.parent)
+
     def is_locked(self) -> bool:
         """Whether a live process trains this run; opens ``.lock`` read-only, so a read-only store answers."""
+        if self.lock_kind() == "lease":
+            from capcli.store.nfs_lock import lease_is_held
+
+            return lease_is_held(self.lease_path)
         try:
             f = open(self.lock_path)
         except FileNotFoundError:
@@ -240,8 +254,22 @@ class RunDir:
 
     @contextmanager
     def lock(self) -> Iterator[None]:
-        """Hold this run exclusively; a second process gets ``RunLockedError`` at once."""
+        """Hold this run exclusively; a second process gets ``RunLockedError`` at once.
+
+        On a network file system, where ``flock`` may not reach other hosts, the lock is a lease
+        marker ``.lease`` with pid and host inside and a heartbeat (docs/cluster.md)."""
         self.path.mkdir(parents=True, exist_ok=True)
+        if self.lock_kind() == "lease":
+            from capcli.store.nfs_lock import LeaseLockBusy, hold_run_lock
+
+            try:
+                with hold_run_lock(self.lease_path, "lease"):
+                    yield
+            except LeaseLockBusy as err:
+                raise RunLockedError(
+                    f"run {self.name} is being trained by {err.holder}; wait for it to finish (a killed process's "
+                    "lease is taken over: at once on its host, after 60 s elsewhere)") from None
+            return
         f = open(self.lock_path, "a+")
         try:
             try:
