@@ -106,7 +106,7 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
                    device=str(device), comm_radius=cfg.env.comm_radius, safety=cfg.env.safety)
     resampler = TeamResampler(cfg.env.name, a.num_envs, resample_every=a.resample_every, seed=cfg.seed, device=str(device))
     get_arch(cfg.arch.name).check_team(resampler.team)
-    actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden).to(device)
+    actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden, cfg.arch.aggregation).to(device)
     critic = make_critic(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.env.team_size, cfg.arch.hidden).to(device)
     target_critic = copy.deepcopy(critic).requires_grad_(False)
     # Two groups so the gradient norm is clipped per network (as separate actor and critic
@@ -202,7 +202,7 @@ def config_dict(cfg: TrainConfig) -> dict:
 def checkpoint(parts: Parts, cfg: TrainConfig, obs: torch.Tensor, stats: EpisodeStats, steps: int, updates: int) -> dict:
     env = parts.env
     meta = {"arch": cfg.arch.name, "env": cfg.env.name, "variant": cfg.env.variant, "obs_dim": env.obs_dim,
-            "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "team_size": cfg.env.team_size, "steps": steps,
+            "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "aggregation": cfg.arch.aggregation, "team_size": cfg.env.team_size, "steps": steps,
             "comm_radius": cfg.env.comm_radius, "seed": cfg.seed}
     return {
         "meta": meta,
@@ -251,7 +251,8 @@ def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") 
     """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta."""
     ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
     meta = ckpt["meta"]
-    actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"]).to(device)
+    actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"],
+                       meta.get("aggregation", "paper")).to(device)
     actor.load_state_dict(ckpt["actor"])
     return actor.eval(), meta
 
@@ -295,7 +296,7 @@ def train(cfg: TrainConfig, run_dir: Path, on_progress: Callable[[dict], None] |
     device = resolve_device(cfg.device)
     parts = build_parts(cfg, device)
     env = parts.env
-    stats = EpisodeStats(a.num_envs, env.metric_names, device)
+    stats = EpisodeStats(a.num_envs, env.metric_names, device, env.final_metrics, env.max_steps)
     latest = ckpt_dir / "latest.pt"
     resumed = latest.exists()
     if resumed:

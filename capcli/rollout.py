@@ -49,22 +49,38 @@ class Rollout:
 class EpisodeStats:
     """Per-env running episode sums, and totals over the episodes finished since the last ``read``.
 
-    All tensors: no host sync inside the rollout loop.
+    Return and length are sums over the episode; a metric in ``final_metrics`` takes its value at
+    the episode's last step (HMT's quota met: a flag only true on the last step), any other its
+    per-step mean. ``steps_to_quota`` (HMT) is the length of an episode that ended by termination,
+    else ``max_steps``, as the evaluation counts it. All tensors: no host sync inside the rollout loop.
     """
 
-    def __init__(self, num_envs: int, metric_names: tuple[str, ...], device: torch.device):
-        self.names = ("return", "length") + tuple(metric_names)
-        self.running = torch.zeros(len(self.names), num_envs, device=device)
+    def __init__(self, num_envs: int, metric_names: tuple[str, ...], device: torch.device,
+                 final_metrics: tuple[str, ...] = (), max_steps: int | None = None):
+        extra = ("steps_to_quota",) if "quota_met" in final_metrics else ()
+        self.names = ("return", "length") + tuple(metric_names) + extra
+        self._final = torch.tensor([name in final_metrics for name in metric_names], device=device)
+        self._max_steps = float(max_steps or 0)
+        self.running = torch.zeros(len(self.names) - len(extra), num_envs, device=device)
         self.finished = torch.zeros(len(self.names), device=device)  # sums of per-episode values
         self.count = torch.zeros((), device=device)
         self._ones = torch.ones(num_envs, device=device)
         self.last: dict[str, float] = {name: float("nan") for name in self.names}
 
     def step(self, reward: torch.Tensor, metrics: dict[str, torch.Tensor], done: torch.Tensor, any_done: bool) -> None:
-        self.running += torch.stack([reward, self._ones] + [metrics[name] for name in self.names[2:]])
+        names = self.names[2:2 + len(self._final)]
+        values = torch.stack([metrics[name] for name in names]) if names else self.running[2:, :]
+        self.running[:2] += torch.stack([reward, self._ones])
+        if names:
+            self.running[2:] = torch.where(self._final[:, None], values, self.running[2:] + values)
         if any_done:
-            # Metrics are per-step: an episode's value is its per-step mean; return and length are sums.
-            per_episode = torch.cat([self.running[:2], self.running[2:] / self.running[1]])
+            length = self.running[1]
+            means = torch.where(self._final[:, None], self.running[2:], self.running[2:] / length)
+            rows = [self.running[:2], means]
+            if len(self.names) > len(self.running):
+                met = metrics["quota_met"] > 0.5
+                rows.append(torch.where(met, length, self._max_steps)[None])
+            per_episode = torch.cat(rows)
             self.finished += (per_episode * done).sum(1)
             self.count += done.sum()
             self.running *= ~done

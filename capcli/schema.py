@@ -36,6 +36,8 @@ class ArchConfig:
     """One of id_mlp, id_gnn, ca_mlp, ca_gnn, ca_cc_gnn."""
     hidden: int = 64
     """Width of every hidden layer."""
+    aggregation: str = "paper"
+    """GNN message aggregation: 'paper' (phi per node, self term, outer ReLU) or 'reference' (the authors' code)."""
 
 
 @dataclass

@@ -86,7 +86,7 @@ def bench_one(env: str, arch: str, updates: int) -> TrainBenchRow:
     device = torch.device("cpu")
     parts = build_parts(cfg, device)
     buf = Rollout.allocate(a.num_steps, a.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device)
-    stats = EpisodeStats(a.num_envs, parts.env.metric_names, device)
+    stats = EpisodeStats(a.num_envs, parts.env.metric_names, device, parts.env.final_metrics, parts.env.max_steps)
     obs = parts.env.reset(parts.resampler.team)
     obs = collect(parts, buf, obs, stats)  # warm-up: allocator, thread pool
     update(parts, buf, a)

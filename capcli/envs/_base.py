@@ -7,7 +7,7 @@ import torch
 from capcli.envs import _rng
 from capcli.envs.api import NUM_ACTIONS, POOL_SIZE, Team
 
-VARIANTS = ("paper", "reference")
+VARIANTS = ("paper", "reference", "per_unit")
 OPTIONS = ("comm_radius", "safety", "eval_penalty", "env_offset")
 """Options every env accepts (so one config can drive either env); each env says which apply."""
 
@@ -38,6 +38,8 @@ class BatchedEnv:
     cap_dim: int
     max_steps: int
     metric_names: tuple[str, ...]
+    final_metrics: tuple[str, ...] = ()
+    variants: tuple[str, ...] = ("paper", "reference")
     cap_low: float
     cap_high: float
     cap_low_inclusive: bool
@@ -58,8 +60,8 @@ class BatchedEnv:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if not isinstance(team_size, int) or team_size < 1:
             raise ValueError(f"team_size must be a positive int, got {team_size!r}")
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}")
+        if variant not in self.variants:
+            raise ValueError(f"unknown variant {variant!r} for {self.name}; expected one of {list(self.variants)}")
         if comm_radius is not None and not comm_radius > 0:
             raise ValueError(f"comm_radius must be > 0 or None (fully connected), got {comm_radius!r}")
         if not isinstance(env_offset, int) or env_offset < 0:

@@ -22,6 +22,12 @@ Modelling choices (DESIGN.md section 3):
   delivered > quota + 0.01; -0.10 x the whole load of any drop that leaves delivered above
   quota + 0.01; +0.25 x (lumber quota + concrete quota) to the robot whose drop meets the
   last quota.
+- ``per_unit`` (capcli's repair of the paper's text, see docs/hmt_reward.md): the paper's
+  terms, but pickup and dropoff pay per unit of material rather than per event: +0.25 x the
+  amount loaded of a material whose quota is unmet, +0.75 x the part of a drop that the quota
+  still needed. The positive rewards of an episode are then bounded by the quotas, so a team
+  cannot earn more by delivering small loads and never finishing, which the paper's per-event
+  rule pays for.
 - Terminated when both quotas are met; truncated at step 100 otherwise.
 - Metrics: ``*_remaining`` = (quota - delivered) / quota (negative = over-provision; the
   denominator is at least 1, as a team of one can draw a quota of 0), ``quota_met``, and
@@ -67,6 +73,9 @@ class HMTEnv(BatchedEnv):
     cap_dim = 2
     max_steps = MAX_STEPS
     metric_names = ("lumber_remaining", "concrete_remaining", "quota_met", "surplus")
+    variants = ("paper", "reference", "per_unit")
+    final_metrics = ("lumber_remaining", "concrete_remaining", "quota_met", "surplus")
+    """Metrics whose value at an episode's last step is the episode's value (the others: per-step mean)."""
     cap_low, cap_high, cap_low_inclusive = 0.0, 1.0, True
     _state_keys = ("pos", "vel", "load", "quotas", "delivered")
 
@@ -150,7 +159,10 @@ class HMTEnv(BatchedEnv):
         else:
             surplus = (after - torch.maximum(before, quotas)).clamp_min_(0)
             surplus = surplus.masked_fill_(surplus <= PAPER_SLACK, 0.0).sum((-1, -2))
-            useful = ((drop > 0) & ~self._met(before, quotas)).sum((-1, -2), dtype=surplus.dtype)
+            if self.variant == "per_unit":
+                useful = (torch.minimum(after, quotas) - before).clamp_min_(0).sum((-1, -2))
+            else:
+                useful = ((drop > 0) & ~self._met(before, quotas)).sum((-1, -2), dtype=surplus.dtype)
             reward = DROPOFF_REWARD * useful - SURPLUS_PENALTY * surplus
         self._delivered = after[:, -1]
         load = self._load.masked_fill(at_site, 0.0)
@@ -160,7 +172,11 @@ class HMTEnv(BatchedEnv):
         load_l, load_c = load.unbind(-1)
         picking = in_zone[..., :2] & ((load_l + load_c) == 0).unsqueeze(-1) & self._can_carry
         self._load = torch.where(picking, self._caps, load)
-        rewarded = (picking & ~met.unsqueeze(1)).sum((-1, -2), dtype=reward.dtype)
+        rewarded = picking & ~met.unsqueeze(1)
+        if self.variant == "per_unit":
+            rewarded = (rewarded * self._caps).sum((-1, -2))
+        else:
+            rewarded = rewarded.sum((-1, -2), dtype=reward.dtype)
         done = met.all(-1)
         reward = torch.add(reward, rewarded, alpha=PICKUP_REWARD)
         reward = torch.where(done, reward, reward - TIME_PENALTY * self.team_size)

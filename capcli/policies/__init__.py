@@ -16,8 +16,8 @@ from capcli.policies.features import Extra, check_team
 from capcli.policies.gnn import GNNActor
 from capcli.policies.mlp import MLPActor
 
-ActorBuilder = Callable[[int, int, int], nn.Module]
-"""(obs_dim, cap_dim, hidden) -> actor with forward(obs, team, adjacency) -> logits (B, N, 5)."""
+ActorBuilder = Callable[[int, int, int, str], nn.Module]
+"""(obs_dim, cap_dim, hidden, aggregation) -> actor with forward(obs, team, adjacency) -> logits (B, N, 5)."""
 
 
 @dataclass(frozen=True)
@@ -44,11 +44,12 @@ class ArchSpec:
 
 
 def _mlp(extra: Extra) -> ActorBuilder:
-    return lambda obs_dim, cap_dim, hidden: MLPActor(obs_dim, cap_dim, extra, hidden)
+    return lambda obs_dim, cap_dim, hidden, aggregation: MLPActor(obs_dim, cap_dim, extra, hidden)
 
 
 def _gnn(extra: Extra, extra_in_encoder: bool) -> ActorBuilder:
-    return lambda obs_dim, cap_dim, hidden: GNNActor(obs_dim, cap_dim, extra, extra_in_encoder, hidden)
+    return lambda obs_dim, cap_dim, hidden, aggregation: GNNActor(obs_dim, cap_dim, extra, extra_in_encoder, hidden,
+                                                                 aggregation)
 
 
 ARCHS: dict[str, ArchSpec] = {
@@ -69,9 +70,11 @@ def get_arch(arch: str) -> ArchSpec:
     return ARCHS[arch]
 
 
-def make_actor(arch: str, obs_dim: int, cap_dim: int, hidden: int = 64) -> nn.Module:
-    """The shared actor of ``arch``: ``forward(obs (B,N,obs_dim), team, adjacency (B,N,N) bool) -> logits (B,N,5)``."""
-    return get_arch(arch).builder(obs_dim, cap_dim, hidden)
+def make_actor(arch: str, obs_dim: int, cap_dim: int, hidden: int = 64, aggregation: str = "paper") -> nn.Module:
+    """The shared actor of ``arch``: ``forward(obs (B,N,obs_dim), team, adjacency (B,N,N) bool) -> logits (B,N,5)``.
+
+    ``aggregation`` ('paper' or 'reference', GNNs only): see ``capcli.policies.gnn``."""
+    return get_arch(arch).builder(obs_dim, cap_dim, hidden, aggregation)
 
 
 def make_critic(arch: str, obs_dim: int, cap_dim: int, team_size: int, hidden: int = 64) -> CentralCritic:

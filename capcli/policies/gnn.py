@@ -4,6 +4,10 @@
     h_i = ReLU(sum_{j in N(i) and i} phi(e_j))      phi = Linear-ReLU-Linear
     logits_i = head(concat(e_i, h_i[, c_i]))        head = Linear-ReLU-Linear
 
+``aggregation="reference"`` is the authors' code instead: the neighbours' encodings are summed
+first (no self term), then a bias-free phi, with no outer ReLU:
+    h_i = phi0(sum_{j in N(i)} e_j)                  phi0 = Linear-ReLU-Linear, no biases
+
 The sum over neighbours is one batched matmul with (adjacency + I), so the actor works for
 any team size and is permutation equivariant. ``extra_in_encoder`` decides whether the id or
 capability is communicated (enters the encoder, CA+CC and ID) or only reaches the head (CA).
@@ -19,13 +23,21 @@ from capcli.policies.features import Extra, actor_inputs, extra_dim
 from capcli.policies.mlp import layer
 
 
+AGGREGATIONS = ("paper", "reference")
+
+
 class GNNActor(nn.Module):
-    def __init__(self, obs_dim: int, cap_dim: int, extra: Extra, extra_in_encoder: bool, hidden: int = 64):
+    def __init__(self, obs_dim: int, cap_dim: int, extra: Extra, extra_in_encoder: bool, hidden: int = 64,
+                 aggregation: str = "paper"):
         super().__init__()
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"unknown GNN aggregation {aggregation!r}; expected one of {list(AGGREGATIONS)}")
+        self.aggregation = aggregation
         self.extra, self.obs_dim, self.cap_dim, self.extra_in_encoder = extra, obs_dim, cap_dim, extra_in_encoder
         e_dim = extra_dim(extra, cap_dim)
         self.encoder = nn.Sequential(layer(obs_dim + (e_dim if extra_in_encoder else 0), hidden), nn.ReLU())
-        self.phi = nn.Sequential(layer(hidden, hidden), nn.ReLU(), layer(hidden, hidden))
+        bias = aggregation == "paper"
+        self.phi = nn.Sequential(layer(hidden, hidden, bias=bias), nn.ReLU(), layer(hidden, hidden, bias=bias))
         head_in = 2 * hidden + (0 if extra_in_encoder else e_dim)
         self.head = nn.Sequential(layer(head_in, hidden), nn.ReLU(), layer(hidden, NUM_ACTIONS, std=0.01))
 
@@ -37,9 +49,12 @@ class GNNActor(nn.Module):
         """``x`` from ``inputs``, ``adjacency`` (B, N, N) bool or 0/1 float without self loops -> logits (B, N, 5)."""
         # The slice is a strided view: the matmul reads it in place, no copy.
         e = self.encoder(x if self.extra_in_encoder else x[..., : self.obs_dim])
-        messages = self.phi(e)
-        # Self term added explicitly: the env's adjacency has no self loops.
-        h = torch.relu(torch.bmm(adjacency.to(messages.dtype), messages) + messages)
+        if self.aggregation == "reference":
+            h = self.phi(torch.bmm(adjacency.to(e.dtype), e))
+        else:
+            messages = self.phi(e)
+            # Self term added explicitly: the env's adjacency has no self loops.
+            h = torch.relu(torch.bmm(adjacency.to(messages.dtype), messages) + messages)
         head_in = [e, h] if self.extra_in_encoder else [e, h, x[..., self.obs_dim :]]
         return self.head(torch.cat(head_in, dim=-1))
 
