@@ -135,10 +135,12 @@ def advantages(parts: Parts, buf: Rollout, a: AlgoConfig, inputs: torch.Tensor |
     values = parts.critic.forward_inputs(inputs).view(T, B, N)
     bootstrap = parts.target_critic if a.advantage == "nstep" else parts.critic
     next_values = bootstrap(buf.next_obs.flatten(0, 1), team).view(T, B, N)
+    # Without truncation bootstrapping a time-limit end counts as terminal, as in the authors' code.
+    terminated = buf.terminated if a.bootstrap_truncation else buf.done
     if a.advantage == "gae":
-        adv, returns = gae(buf.rewards, values, next_values, buf.terminated, buf.done, a.gamma, a.gae_lambda)
+        adv, returns = gae(buf.rewards, values, next_values, terminated, buf.done, a.gamma, a.gae_lambda)
     elif a.advantage == "nstep":
-        returns = nstep_returns(buf.rewards, next_values, buf.terminated, buf.done, a.gamma, a.nstep)
+        returns = nstep_returns(buf.rewards, next_values, terminated, buf.done, a.gamma, a.nstep)
         adv = returns - values
     else:
         raise ValueError(f"algo.advantage must be 'gae' or 'nstep', got {a.advantage!r}")
@@ -160,7 +162,10 @@ def update(parts: Parts, buf: Rollout, a: AlgoConfig) -> dict[str, float]:
     mb_size = math.ceil(rows / a.num_minibatches)
     totals = torch.zeros(7, device=parts.device)
     n = 0
-    for _ in range(a.update_epochs):
+    for epoch in range(a.update_epochs):
+        if a.advantages_per_epoch and epoch > 0:  # the authors' code: targets from the critic as it is now
+            _, adv, returns = (x.flatten(0, 1) for x in advantages(parts, buf, a, inputs))
+            per_robot = torch.stack([per_robot[..., 0], adv, returns, per_robot[..., 3]], dim=-1)
         order = torch.randperm(rows, generator=parts.generator, device=parts.device)
         for mb in order.split(mb_size):
             mb_inputs = inputs.index_select(0, mb)

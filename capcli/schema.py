@@ -84,6 +84,10 @@ class AlgoConfig:
     """Gradient-norm clip, applied to the actor and to the critic separately."""
     norm_adv: bool = True
     """Normalise advantages per minibatch."""
+    bootstrap_truncation: bool = True
+    """Bootstrap V(final obs) where an episode hits its time limit (False: treat it as terminal, as the authors did)."""
+    advantages_per_epoch: bool = False
+    """Recompute advantages and returns with the current critic before every epoch (the authors' code), not once."""
     resample_every: int = 10
     """Episodes between training-team resamples, per env."""
     checkpoint_every: int = 200_000

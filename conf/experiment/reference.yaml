@@ -14,6 +14,8 @@ arch:
   aggregation: reference
 algo:
   norm_adv: false
+  bootstrap_truncation: false
+  advantages_per_epoch: true
   num_envs: 64
   num_steps: 100
   resample_every: 5
