@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import fcntl
 import json
-import os
 import re
-import socket
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -259,35 +257,17 @@ class RunDir:
         On a network file system, where ``flock`` may not reach other hosts, the lock is a lease
         marker ``.lease`` with pid and host inside and a heartbeat (docs/cluster.md)."""
         self.path.mkdir(parents=True, exist_ok=True)
-        if self.lock_kind() == "lease":
-            from capcli.store.nfs_lock import LeaseLockBusy, hold_run_lock
+        from capcli.store.nfs_lock import LeaseLockBusy, hold_run_lock
 
-            try:
-                with hold_run_lock(self.lease_path, "lease"):
-                    yield
-            except LeaseLockBusy as err:
-                raise RunLockedError(
-                    f"run {self.name} is being trained by {err.holder}; wait for it to finish (a killed process's "
-                    "lease is taken over: at once on its host, after 60 s elsewhere)") from None
-            return
-        f = open(self.lock_path, "a+")
+        kind = self.lock_kind()
         try:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                f.seek(0)
-                holder = f.read().strip() or "another process"
-                raise RunLockedError(
-                    f"run {self.name} is in use: trained by {holder}, or read by `capcli evaluate`; wait for it "
-                    "to finish (a killed process releases the lock by itself)"
-                ) from None
-            f.seek(0)
-            f.truncate()
-            f.write(f"pid {os.getpid()} on {socket.gethostname()}")
-            f.flush()
-            yield
-        finally:
-            f.close()
+            with hold_run_lock(self.lease_path if kind == "lease" else self.lock_path, kind):
+                yield
+        except LeaseLockBusy as err:
+            raise RunLockedError(
+                f"run {self.name} is being trained by {err.holder} (or read by `capcli evaluate`); wait for it to "
+                "finish (a killed process releases the lock by itself; another host's lease is taken over after 60 s)"
+            ) from None
 
     def eval_lock_path(self, split: str) -> Path:
         return self.eval_dir / f".{split}.lock"
