@@ -450,8 +450,11 @@ def _tensorboard_steps(folder: Path) -> list[int]:
 def test_ctrl_c_prints_one_line_then_resume_logs_each_step_once(tmp_path):
     root = tmp_path / "store"
     overrides = ["experiment=smoke", f"store.root={root}", "algo.total_steps=8192", "algo.checkpoint_every=1024"]
+    # A shell that starts jobs in the background hands them SIGINT ignored, and Python keeps an
+    # ignored SIGINT ignored: give the trainer the default disposition, as a terminal would.
     proc = subprocess.Popen([sys.executable, "-m", "capcli", "train", *overrides], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     run = RunDir.of(root, "smoke", "hsn", "ca_cc_gnn", 0)
     deadline = time.time() + 60
     while time.time() < deadline:  # past a checkpoint, with updates logged after it
