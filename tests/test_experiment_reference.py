@@ -57,3 +57,14 @@ def test_reference_algo_options_train_and_change_the_targets(tmp_path):
     cfg = compose(["env=hmt", "experiment=smoke", "algo.advantages_per_epoch=true", "algo.bootstrap_truncation=false"])
     result = train(cfg, RunDir(tmp_path))
     assert result.steps >= cfg.algo.total_steps
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["env=hsn", "env.variant=per_unit"], "env.variant must be one of \\['paper', 'reference'\\] for env hsn"),
+    (["arch.aggregation=mean"], "arch.aggregation must be 'paper' or 'reference'"),
+])
+def test_unknown_variant_or_aggregation_fails_at_composition(overrides, message):
+    from capcli.errors import UserError
+
+    with pytest.raises((UserError, ValueError), match=message):
+        compose(overrides)

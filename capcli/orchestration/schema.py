@@ -20,6 +20,9 @@ from typing import Optional
 
 from capcli.store.runs import check_name
 
+ENV_VARIANTS = {"hsn": ("paper", "reference"), "hmt": ("paper", "reference", "per_unit")}
+"""Reward rules each env knows (the envs check the same at construction; this fails at composition)."""
+
 
 def _check(ok: bool, key: str, rule: str, value: object) -> None:
     if not ok:
@@ -53,6 +56,9 @@ class EnvConfig:
         _check(self.comm_radius is None or (_finite(self.comm_radius) and self.comm_radius > 0),
                "env.comm_radius", "null or a finite number > 0", self.comm_radius)
         _check(self.paper_total_steps >= 1, "env.paper_total_steps", ">= 1", self.paper_total_steps)
+        variants = ENV_VARIANTS.get(self.name)
+        _check(variants is None or self.variant in variants, "env.variant",
+               f"one of {list(variants or ())} for env {self.name}", self.variant)
 
 
 @dataclass
@@ -69,6 +75,8 @@ class ArchConfig:
     def __post_init__(self) -> None:
         check_name("arch.name", self.name)
         _check(self.hidden >= 1, "arch.hidden", ">= 1", self.hidden)
+        _check(self.aggregation in ("paper", "reference"), "arch.aggregation", "'paper' or 'reference'",
+               self.aggregation)
 
 
 @dataclass
