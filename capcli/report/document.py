@@ -11,6 +11,7 @@ import pandas as pd
 
 from capcli import __version__
 from capcli.report.claims import FAILS, HOLDS, INCONCLUSIVE, ClaimResult
+from capcli.report.diagnose import one_material_runs
 from capcli.report.figures import Figure
 from capcli.report.load import StoreData
 from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, arch_sort_key
@@ -89,6 +90,12 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         lines += ["### Missing runs and splits", ""] + [f"- {m}" for m in data.missing] + [""]
     if data.notes:
         lines += ["### Notes", ""] + [f"- {n}" for n in data.notes] + [""]
+    stuck = one_material_runs(data.episodes)
+    if stuck:
+        lines += ["### Runs that never deliver a material", "",
+                  "A team that learns to carry one material and never finds the other depot is a known local "
+                  "optimum of HMT (docs/hmt_reward.md). These runs are in every table and claim as they are; "
+                  "read their architecture's spread with them in mind.", ""] + [f"- {s}" for s in stuck] + [""]
     lines += [
         "## Method", "",
         "Seeds are the unit of replication. For every env x split x team size x architecture, each "
