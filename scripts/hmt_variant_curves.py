@@ -3,7 +3,8 @@
     python scripts/hmt_variant_curves.py STORE OUT.png [VARIANT=EXPERIMENT ...]
 
 Each VARIANT=EXPERIMENT pair names the store experiment that trained that rule set
-(default: paper=hmt_paper_text reference=hmt_reference per_unit=repro). Every architecture the
+(default: paper=hmt_paper_10m reference=hmt_reference_10m per_unit=hmt_per_unit_10m); a label
+may be any text, e.g. "per_unit, ent 0.03=hmt_per_unit_10m_ent0.03". Every architecture the
 experiments share is drawn: one column per metric (return, % episodes meeting the quota,
 steps to quota), one row per architecture, one line per rule set: the mean over seeds, with
 a band showing the range over seeds.
@@ -25,8 +26,8 @@ from capcli.report.load import StoreData, _read_curves
 from capcli.report.spec import arch_label
 from capcli.store.runs import find_runs
 
-DEFAULT = {"paper": "hmt_paper_text", "reference": "hmt_reference", "per_unit": "repro"}
-COLOURS = {"paper": "#d62728", "reference": "#7f7f7f", "per_unit": "#1f77b4"}
+DEFAULT = {"paper": "hmt_paper_10m", "reference": "hmt_reference_10m", "per_unit": "hmt_per_unit_10m"}
+COLOURS = {"paper": "#d62728", "reference": "#7f7f7f", "per_unit": "#1f77b4", "per_unit, ent 0.03": "#2ca02c"}
 PANELS = (("return", "team return (training)", 1.0), ("quota_met", "% episodes meeting the quota", 100.0),
           ("steps_to_quota", "steps to quota (100 = not met)", 1.0))
 
