@@ -7,7 +7,10 @@ Each VARIANT=EXPERIMENT pair names the store experiment that trained that rule s
 may be any text, e.g. "per_unit, ent 0.03=hmt_per_unit_10m_ent0.03". Every architecture the
 experiments share is drawn: one column per metric (return, % episodes meeting the quota,
 steps to quota), one row per architecture, one line per rule set: the mean over seeds, with
-a band showing the range over seeds.
+a band showing the range over seeds. It also prints two markdown tables: each rule set's training
+quota met and return over its last 10 logged updates, and, where the runs were evaluated on
+new-teams, the greedy share of 4-robot episodes that met the quota; each as the mean over seeds
+with the range over seeds.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from capcli.report.load import StoreData, _read_curves
+from capcli.report.load import StoreData, _read_curves, load_store
 from capcli.report.spec import arch_label
 from capcli.store.runs import find_runs
 
@@ -68,11 +71,43 @@ def draw(curves: pd.DataFrame, out: Path) -> None:
     fig.savefig(out, dpi=110)
 
 
+def _cell(values: pd.Series, scale: float, digits: int) -> str:
+    v = scale * values
+    return f"{v.mean():.{digits}f} [{v.min():.{digits}f}, {v.max():.{digits}f}]"
+
+
+def final_table(curves: pd.DataFrame) -> str:
+    """Training quota met (%) and return over the last 10 updates: mean [min, max] over seeds."""
+    rows = ["| rules | architecture | seeds | env steps | quota met (%) | return |", "|---|---|---|---|---|---|"]
+    for (variant, arch), runs in curves.groupby(["variant", "arch"], sort=False):
+        last = runs.sort_values("step").groupby("seed").tail(10).groupby("seed")
+        per_seed, steps = last[["quota_met", "return"]].mean(), last["step"].max().min()
+        rows.append(f"| {variant} | {arch_label(arch)} | {len(per_seed)} | {steps / 1e6:.1f}M | "
+                    f"{_cell(per_seed['quota_met'], 100, 1)} | {_cell(per_seed['return'], 1, 2)} |")
+    return "\n".join(rows)
+
+
+def greedy_table(store: Path, experiments: dict[str, str]) -> str:
+    """Greedy new-teams, 4 robots: % of episodes meeting the quota per seed, and mean over seeds."""
+    rows = ["| rules | architecture | per seed (%) | mean (%) |", "|---|---|---|---|"]
+    for variant, experiment in experiments.items():
+        episodes = load_store(store, experiment).episodes
+        if episodes.empty:
+            continue
+        four = episodes[(episodes["env"] == "hmt") & (episodes["split"] == "new-teams") & (episodes["team_size"] == 4)]
+        for arch, runs in four.groupby("arch"):
+            per_seed = 100 * runs.groupby("seed")["quota_met"].mean()
+            rows.append(f"| {variant} | {arch_label(arch)} | {', '.join(f'{v:.1f}' for v in per_seed)} | "
+                        f"{per_seed.mean():.1f} |")
+    return "\n".join(rows)
+
+
 def main() -> None:
     store, out = Path(sys.argv[1]), Path(sys.argv[2])
     pairs = dict(arg.split("=", 1) for arg in sys.argv[3:]) or DEFAULT
-    draw(load(store, pairs), out)
-    print(out)
+    curves = load(store, pairs)
+    draw(curves, out)
+    print(final_table(curves), "", greedy_table(store, pairs), "", out, sep="\n")
 
 
 if __name__ == "__main__":
