@@ -95,7 +95,9 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         lines += ["### Runs that never deliver a material", "",
                   "A team that learns to carry one material and never finds the other depot is a known local "
                   "optimum of HMT (docs/hmt_reward.md). These runs are in every table and claim as they are; "
-                  "read their architecture's spread with them in mind.", ""] + [f"- {s}" for s in stuck] + [""]
+                  "read their architecture's spread with them in mind. An entropy coefficient of 0.03 "
+                  "(`algo.ent_coef=0.03`) instead of 0.01 kept every seed tested there off it.", ""]
+        lines += [f"- {s}" for s in stuck] + [""]
     lines += [
         "## Method", "",
         "Seeds are the unit of replication. For every env x split x team size x architecture, each "
