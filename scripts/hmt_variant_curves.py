@@ -47,7 +47,7 @@ def load(store: Path, experiments: dict[str, str]) -> pd.DataFrame:
 
 def draw(curves: pd.DataFrame, out: Path) -> None:
     archs = [a for a in ("ca_mlp", "ca_cc_gnn", "id_mlp", "ca_gnn", "id_gnn")
-             if curves[curves["arch"] == a]["variant"].nunique() > 1]
+             if (curves["arch"] == a).any()]
     fig, axes = plt.subplots(len(archs), len(PANELS), figsize=(4.2 * len(PANELS), 3.0 * len(archs)), squeeze=False)
     for row, arch in zip(axes, archs):
         for ax, (column, label, scale) in zip(row, PANELS):
