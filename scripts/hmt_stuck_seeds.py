@@ -68,6 +68,8 @@ def table(logs: pd.DataFrame) -> pd.DataFrame:
 
 
 def main() -> None:
+    if len(sys.argv) < 4 or any("=" not in arg for arg in sys.argv[3:]):
+        raise SystemExit(__doc__)
     store, out = Path(sys.argv[1]), Path(sys.argv[2])
     logs = load(store, dict(arg.split("=", 1) for arg in sys.argv[3:]))
     draw(logs, out)

@@ -103,6 +103,8 @@ def greedy_table(store: Path, experiments: dict[str, str]) -> str:
 
 
 def main() -> None:
+    if len(sys.argv) < 3 or any("=" not in arg for arg in sys.argv[3:]):
+        raise SystemExit(__doc__)
     store, out = Path(sys.argv[1]), Path(sys.argv[2])
     pairs = dict(arg.split("=", 1) for arg in sys.argv[3:]) or DEFAULT
     curves = load(store, pairs)

@@ -10,6 +10,7 @@ the mean steps spent in the lumber depot, the concrete depot and the site per ep
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import torch
 
@@ -22,8 +23,12 @@ GROUPS = ((0.0, 0.35), (0.35, 0.65), (0.65, 1.01))
 
 
 def main() -> None:
+    if len(sys.argv) < 2:
+        raise SystemExit(__doc__)
     zones = torch.tensor([LUMBER_DEPOT, CONCRETE_DEPOT, SITE])
     for path in sys.argv[1:]:
+        if not Path(path).is_file():
+            raise SystemExit(f"no checkpoint at {path}; pass a run's checkpoints/final.pt")
         actor, _ = load_actor(path)
         teams = training_teams("hmt").select(torch.arange(EPISODES) % 5)
         env = make_env("hmt", EPISODES, 4, variant="per_unit", seed=7)

@@ -1,7 +1,7 @@
 """Runs caught in a failure mode that a mean over seeds hides, named so a verdict is read with them in mind.
 
 HMT's known one: a team that learns to carry one material and never discovers the other depot
-(docs/hmt_reward.md, "One seed in three gets stuck"). Such a seed meets no quota on any split and
+(docs/hmt_reward.md, "The stuck seeds"). Such a seed meets no quota on any split and
 pulls its architecture's mean far down, whatever the architecture could do; the report names it
 instead of letting it pass as an average.
 """
