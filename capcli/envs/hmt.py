@@ -23,11 +23,14 @@ Modelling choices (docs/architecture.md, "Decisions and departures"):
   quota + 0.01; +0.25 x (lumber quota + concrete quota) to the robot whose drop meets the
   last quota.
 - ``per_unit`` (capcli's repair of the paper's text, see docs/hmt_reward.md): the paper's
-  terms, but pickup and dropoff pay per unit of material rather than per event: +0.25 x the
-  amount loaded of a material whose quota is unmet, +0.75 x the part of a drop that the quota
-  still needed. The positive rewards of an episode are then bounded by the quotas, so a team
-  cannot earn more by delivering small loads and never finishing, which the paper's per-event
-  rule pays for.
+  terms, but pickup and dropoff pay per unit of material that the quota needs, rather than per
+  event: +0.25 x the part of a load that the quota still needs after what the team has
+  delivered and what it already carries (robots in index order, as for drops), +0.75 x the
+  part of a drop that the quota still needed. Each unit of a quota is then paid at most once
+  for its pickup and once for its drop, so an episode's positive rewards are bounded by
+  1.0 x the quotas, and surplus (picked or delivered) never pays: a team cannot earn more by
+  delivering small loads, by over-picking, or by waiting for teammates to load before it
+  finishes.
 - Terminated when both quotas are met; truncated at step 100 otherwise.
 - Metrics: ``*_remaining`` = (quota - delivered) / quota (negative = over-provision; the
   denominator is at least 1, as a team of one can draw a quota of 0), ``quota_met``, and
@@ -172,12 +175,15 @@ class HMTEnv(BatchedEnv):
         met = self._met(self._delivered, self._quotas)  # (B, 2)
         load_l, load_c = load.unbind(-1)
         picking = in_zone[..., :2] & ((load_l + load_c) == 0).unsqueeze(-1) & self._can_carry
-        self._load = torch.where(picking, self._caps, load)
-        rewarded = picking & ~met.unsqueeze(1)
         if self.variant == "per_unit":
-            rewarded = (rewarded * self._caps).sum((-1, -2))
+            # Pay only for what the quota still needs once the delivered and the in-transit
+            # amounts are counted, robots in index order, so over-picking never pays.
+            picked = picking * self._caps
+            secured = (self._delivered + load.sum(1)).unsqueeze(1) + picked.cumsum(1)
+            rewarded = (torch.minimum(secured, quotas) - (secured - picked)).clamp_min_(0).sum((-1, -2))
         else:
-            rewarded = rewarded.sum((-1, -2), dtype=reward.dtype)
+            rewarded = (picking & ~met.unsqueeze(1)).sum((-1, -2), dtype=reward.dtype)
+        self._load = torch.where(picking, self._caps, load)
         done = met.all(-1)
         reward = torch.add(reward, rewarded, alpha=PICKUP_REWARD)
         reward = torch.where(done, reward, reward - TIME_PENALTY * self.team_size)

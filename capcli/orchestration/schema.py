@@ -164,6 +164,8 @@ class ExperimentConfig:
     """Folder under the store root that holds this experiment's runs."""
     description: str = ""
     """One line for humans."""
+    revision: str = ""
+    """A pinned preset's record of the capcli revision it was trained at ('' = not pinned; run.json has each run's)."""
 
     def __post_init__(self) -> None:
         check_name("experiment.name", self.name)
