@@ -9,7 +9,7 @@ defaults:
 experiment:
   name: converged
   description: "HMT to 10M env steps (25% of the paper's 40M), per_unit as fixed in issue 17, entropy 0.03"
-  revision: e04cc1a+per_unit-need  # the capcli revision these runs were trained at (run.json has the exact one)
+  revision: 7d71f87  # the capcli revision these runs were trained at (run.json has the exact one)
 env:
   variant: per_unit
   team_size: 4

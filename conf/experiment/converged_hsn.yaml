@@ -9,7 +9,7 @@ defaults:
 experiment:
   name: converged
   description: "HSN to 3M env steps (15% of the paper's 20M), where the training curves have flattened"
-  revision: e04cc1a+per_unit-need  # the capcli revision these runs were trained at (run.json has the exact one)
+  revision: 7d71f87  # the capcli revision these runs were trained at (run.json has the exact one)
 env:
   variant: paper
   team_size: 4
