@@ -28,8 +28,10 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks (throughput on this machine).", no_args_is_help=True)
 store_app = typer.Typer(help="Maintenance of the result store.", no_args_is_help=True)
+report_app = typer.Typer(invoke_without_command=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(store_app, name="store")
+app.add_typer(report_app, name="report")
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -303,16 +305,22 @@ def store_repair(
 # --- report ------------------------------------------------------------------------------
 
 
-@app.command()
+@report_app.callback()
 @user_errors
 def report(
+    ctx: typer.Context,
     store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
     experiment: Optional[str] = typer.Option(
         None, "--experiment", help="Experiment to report (default: the only one, or 'default')."
     ),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default STORE/<experiment>/report)."),
 ) -> None:
-    """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store."""
+    """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store.
+
+    `capcli report calibrate` measures what those verdicts are worth (see its --help).
+    """
+    if ctx.invoked_subcommand is not None:
+        return
     from capcli.report import build_report
     from capcli.report.load import resolve_experiment
 
@@ -336,3 +344,46 @@ def report(
         raise UserError(f"cannot write the report to {where}: {err.strerror or err}; nothing was left there"
                         + ("" if out is None else " (choose another --out)")) from None
     typer.echo(f"report: {out_dir / 'REPORT.md'}")
+
+
+@report_app.command("calibrate")
+@user_errors
+def report_calibrate(
+    seeds: str = typer.Option("3", "--seeds", help="Seeds per arch, or a comma list (3,5,10)."),
+    trials: int = typer.Option(200, "--trials", min=1, help="Simulated studies per claim and setting."),
+    effect: str = typer.Option("null", "--effect", help="null, margin or paper, or a comma list of them."),
+    claims: Optional[str] = typer.Option(None, "--claims", help="Only these claims, e.g. C2,C5 (default: all)."),
+    summary: Optional[Path] = typer.Option(
+        None, "--summary", help="A report's summary.csv whose seed spread to simulate (default: the built-in one)."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object per claim and setting."),
+) -> None:
+    """Simulate the claims engine with a known truth and print its false and decided verdict rates."""
+    import json
+
+    from capcli.report import calibrate as cal
+    from capcli.report.claims import CLAIMS
+
+    seed_counts = _csv_ints(seeds, "--seeds")
+    if any(n < 2 for n in seed_counts):
+        raise UserError(f"--seeds must be at least 2 per arch (a permutation test needs 2), got {seeds!r}")
+    effects = [e.strip() for e in effect.split(",") if e.strip()]
+    bad = [e for e in effects if e not in cal.EFFECTS]
+    if bad or not effects:
+        raise UserError(f"--effect must be one of {', '.join(cal.EFFECTS)} (or a comma list), got {effect!r}")
+    keys = [k.strip().upper() for k in claims.split(",")] if claims else None
+    known = [c.key for c in CLAIMS]
+    if keys and any(k not in known for k in keys):
+        raise UserError(f"--claims must name claims among {', '.join(known)}, got {claims!r}")
+    if summary is not None and not summary.is_file():
+        raise UserError(f"--summary {summary} is not a file; pass a report's summary.csv")
+    try:
+        spread = cal.Spread.read(summary)
+    except (ValueError, OSError) as err:
+        raise UserError(f"--summary {summary}: {err}") from None
+    results = cal.calibrate(seed_counts, trials, effects, spread, keys)
+    if as_json:
+        for record in cal.as_records(results):
+            typer.echo(json.dumps(record))
+    else:
+        typer.echo(cal.render(results))

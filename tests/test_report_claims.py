@@ -8,10 +8,10 @@ import pytest
 from capcli.report import claims, stats
 from capcli.report._synth import paper_like, synth_frame
 
-FAST = dict(teams=5, episodes=4, episode_sd=0.1)
+FAST = dict(teams=5, episodes=4, episode_sd=0.05, seed_sd=0.01)
 
 
-def _verdicts(means=None, seeds=3, **kwargs) -> dict[str, claims.ClaimResult]:
+def _verdicts(means=None, seeds=5, **kwargs) -> dict[str, claims.ClaimResult]:
     frame = synth_frame(seeds=seeds, means=means, **{**FAST, **kwargs})
     return {r.claim.key: r for r in claims.evaluate_claims(stats.seed_scores(frame))}
 
@@ -52,7 +52,9 @@ FLIPS = {
 
 @pytest.mark.parametrize("key", sorted(FLIPS))
 def test_verdict_flips_when_the_data_flips(key, paper_results):
-    flipped = _verdicts(FLIPS[key](paper_like()))
+    # 6 seeds: at one team size (C1, C5) the smallest p of 5 vs 5 seeds, 1/252, cannot survive
+    # Holm's correction over C5's 14 checks (14/252 > 0.05); 1/924 can.
+    flipped = _verdicts(FLIPS[key](paper_like()), seeds=6)
     assert paper_results[key].verdict == claims.HOLDS
     assert flipped[key].verdict == claims.FAILS, [(c.check.describe(), c.value, c.verdict) for c in flipped[key].checks]
     failing = [c for c in flipped[key].checks if c.verdict == claims.FAILS]
@@ -85,10 +87,11 @@ def test_missing_runs_are_inconclusive_and_named():
 def test_no_effect_is_inconclusive():
     means = paper_like()
     means["hsn"]["new-robots"]["ca_gnn"]["return"] = means["hsn"]["new-robots"]["ca_cc_gnn"]["return"]
-    r = _verdicts(means, seeds=5, seed_sd=0.1, envs=("hsn",))["C7"]
+    r = _verdicts(means, seeds=5, **{**FAST, "seed_sd": 0.1}, envs=("hsn",))["C7"]
     first = r.checks[0]  # CA+CC(GNN) beats CA(GNN): the same distribution
     assert first.verdict == claims.INCONCLUSIVE and first.value.low < 0.5 < first.value.high
-    assert r.verdict == claims.INCONCLUSIVE and any("CI too wide" in reason for reason in r.reasons)
+    assert r.verdict == claims.INCONCLUSIVE and any(reason.startswith("not decided at 0.05: CA+CC(GNN) beats CA(GNN)")
+                                                    for reason in r.reasons)
 
 
 def test_false_verdicts_under_no_effect_are_rare():
@@ -108,7 +111,8 @@ def test_false_verdicts_under_no_effect_are_rare():
 
 def test_claims_markdown_lists_rules_statistics_and_verdicts(paper_results):
     text = claims.render_claims(list(paper_results.values()))
-    assert "## Decision rules" in text and "P(A > B)" in text and "IQM(A) - IQM(B)" in text
+    assert "## Decision rules" in text and "P(A > B)" in text and "mean(A) - mean(B)" in text
+    assert "Holm" in text and "intersection-union" in text
     for i in range(1, 8):
         assert f"## C{i}: holds" in text
     assert "95% CI" in text and "margin ±" in text

@@ -33,7 +33,7 @@ PAPER_LIKE: dict[str, dict[str, dict[str, dict[str, float]]]] = {
                         zip(ARCH_ORDER, (1.0, 1.2, 3.0, 2.8, 2.5), (60.0, 58.0, 30.0, 33.0, 36.0))},
     },
     "hsn": {
-        "train": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-5.0, -4.9, -8.0, -5.0, -4.9))},
+        "train": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-5.0, -4.75, -8.0, -5.0, -4.75))},
         "new-teams": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-9.0, -9.5, -7.0, -6.0, -5.0))},
         "new-robots": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-9.0, -9.0, -8.0, -6.0, -5.0))},
         "large-teams": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-30.0, -31.0, -25.0, -22.0, -20.0))},

@@ -1,57 +1,75 @@
 """The paper's claims C1..C7, each checked on the runs that exist, with a verdict.
 
-A claim is a set of pairwise checks between architectures. Each check has a statistic with a
-95% bootstrap CI over seeds and its own verdict; the claim holds when every check holds, does
-not hold when any check does not hold, and is inconclusive otherwise. The rules are written
-out in ``DECISION_RULES`` (copied into claims.md) so a reader can redo them by hand.
+A claim is a set of pairwise checks between architectures. Every check is a hypothesis test
+with a p-value, whatever its kind, and a claim's verdict keeps its error rate over its checks:
+"holds" needs every check to hold at alpha (an intersection-union test, valid with no
+correction), "does not hold" needs a check that fails after Holm's correction across the
+claim's checks. The rules are written out in ``DECISION_RULES`` (copied into claims.md) so a
+reader can redo them by hand; ``capcli report calibrate`` (``report.calibrate``) measures what
+they are worth by simulation.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from capcli.report.spec import CA_ARCHS, ENV_TITLE, ID_ARCHS, METRIC_BY_COLUMN, SPLIT_TITLE, arch_label
-from capcli.report.stats import Comparison, iqm, iqm_difference, permutation_pvalue, probability_of_improvement
+from capcli.report.stats import (
+    Comparison,
+    holm,
+    mean_difference,
+    permutation_pvalues,
+    probability_of_improvement,
+    shifted_pvalues,
+)
 
 MIN_SEEDS = 3          # 3 vs 3 seeds all ordered one way happens by chance with p = 1/20
 ALPHA = 0.05
-COMPARABLE_MARGIN = 0.10  # "comparable" / "no more than": within 10% of the reference's |IQM|
+COMPARABLE_MARGIN = 0.10  # "comparable" / "no more than": within 10% of the reference's |mean|
 
 HOLDS, FAILS, INCONCLUSIVE = "holds", "does not hold", "inconclusive"
 
 DECISION_RULES = f"""\
 - **Unit of replication: the seed.** A seed's score is the mean of the metric over all its
-  episodes at one team size; every statistic below is computed from seed scores.
-- **"A beats B"**: probability of improvement P(A > B) (rliable, Agarwal et al. 2021): the
-  share of seed pairs (one seed of A, one of B, ties count one half) in which A's score is
-  better, averaged over the claim's team sizes. For "lower is better" metrics (steps) better
-  means lower. 95% CI: percentile bootstrap (2000 resamples, fixed seed) resampling the seeds
-  of each arch and team size independently. p: one-sided permutation test of the same
-  statistic, seeds relabelled within each team size (exact while cheap). **holds** if the CI
-  lies above 0.5 and p(A beats B) <= {ALPHA}; **does not hold** if the CI lies below 0.5 and
-  p(B beats A) <= {ALPHA}; **inconclusive** otherwise. (The test is there because with 3
-  seeds a percentile CI alone excludes 0.5 about twice as often as it should when there is no
-  difference; with the test a verdict under no difference has at most a {ALPHA:.0%} chance per
-  direction. 3 vs 3 seeds all in one order gives the smallest p possible, 1/20.)
-- **"A is comparable to B"**: difference of IQMs, IQM(A) - IQM(B), of the seed scores pooled
-  over the claim's team sizes, with the same bootstrap CI. Margin m = {COMPARABLE_MARGIN:.0%}
-  of |IQM(B)|. **holds** if the CI lies inside [-m, +m], **does not hold** if it lies wholly
-  outside, **inconclusive** otherwise.
-- **"A needs no more than B"** (non-inferiority): the same difference, signed so that positive
-  means A is worse. **holds** if the CI's upper end is <= m, **does not hold** if its lower end
-  is > m, **inconclusive** otherwise.
-- **Data**: a check needs at least {MIN_SEEDS} seeds of each arch at each of its team sizes;
-  with fewer, or runs missing, it is **inconclusive** and says which (its statistic is still
-  shown when it can be computed).
-- **A claim** holds if all its checks hold, does not hold if any check does not hold, and is
-  inconclusive otherwise. (Requiring every check to hold keeps "holds" conservative without a
-  multiple-comparison correction; "does not hold" is less conservative for claims of many checks.)
+  episodes at one team size; every statistic below is computed from seed scores. Every test
+  is a permutation test that relabels seeds between A and B *within* each team size
+  (stratified), exactly while there are at most 200,000 relabellings, else by 20,000 random ones.
+- **"A beats B"**: statistic P(A > B), the probability of improvement (rliable, Agarwal et al.
+  2021): the share of seed pairs (one seed of A, one of B, ties count one half) in which A's
+  score is better, averaged over the claim's team sizes ("better" means lower for steps). Its
+  95% CI is a percentile bootstrap over seeds, shown for reading, not used to decide.
+  p(holds) = the one-sided permutation p of "A beats B"; p(fails) = that of "B beats A".
+- **"A is comparable to B"** (equivalence, two one-sided tests): statistic d = the mean over
+  team sizes of mean(A) - mean(B). Margin m = {COMPARABLE_MARGIN:.0%} of |mean(B)| (B's seed scores
+  averaged over the sizes), fixed by the claim's wording before the data are seen. Each one-sided
+  test shifts A by the boundary it tests (A - m or A + m) and permutes: under a location shift the
+  two are then exchangeable. p(holds) = max(p of "d < +m", p of "d > -m"); p(fails) =
+  min(p of "d > +m", p of "d < -m"). (The two failing directions exclude each other: at the
+  boundary d = +m, the test of "d < -m" rejects far less often than alpha unless m is small
+  against the seed spread; `capcli report calibrate --effect margin` measures the total.)
+- **"A needs no more than B"** (non-inferiority): w = how much worse A is than B (mean(A) -
+  mean(B) for steps, mean(B) - mean(A) for return), same margin. p(holds) = p of "w < m";
+  p(fails) = p of "w > m", both by the shifted permutation test.
+- **A check** holds if p(holds) <= {ALPHA}; does not hold if its Holm-corrected p(fails) <= {ALPHA}
+  (below); otherwise it is inconclusive. It needs at least {MIN_SEEDS} seeds of each arch at each of its team
+  sizes; with fewer, or runs missing, it is **inconclusive** and says which (its statistic is
+  still shown when it can be computed).
+- **A claim holds** if every one of its checks holds. That is an intersection-union test
+  (Berger 1982): a claim whose statement is false in any one check holds with probability at
+  most {ALPHA:.0%}, with no correction for the number of checks.
+- **A claim does not hold** if at least one check's p(fails), Holm-corrected (1979) across the
+  claim's tested checks, is <= {ALPHA}: sort the k p(fails) ascending, multiply the i-th by
+  (k - i + 1), keep the running maximum. A claim whose every check is true then comes out
+  "does not hold" with probability at most {ALPHA:.0%}, whatever the number of checks.
+- **Otherwise the claim is inconclusive.** claims.md lists, under each claim that is not
+  decided or does not hold, the checks that made it so, with their p-values.
+- What these rules are worth at 3, 5 and 10 seeds, measured: `capcli report calibrate`
+  (docs/results/converged/calibration.md).
 """
-
 
 class Check(NamedTuple):
     kind: str          # "better" | "comparable" | "no_worse"
@@ -79,6 +97,37 @@ class Claim:
     sizes: tuple[int, ...]
     text: str
     checks: tuple[Check, ...]
+    source: str = ""
+    """The paper's words this claim tests, with their line in ``capcomm_corl2023.tex``."""
+
+
+PAPER = "capcomm_corl2023.tex"
+SOURCES = {
+    "C1": f"{PAPER}:195 (Fig. 3 caption): \"capability-aware policies performed comparably to ID-based "
+          "policies in terms of both average return [...] and task-specific metrics\"; the abstract (:71): "
+          "\"comparable performance on the training set\". The text (:207) says more: \"capability-based "
+          "policies took fewer steps per episode [...] to achieve comparable rewards\". capcli tests the "
+          "caption's and the abstract's reading (no more steps, comparable return), the weaker of the two.",
+    "C2": f"{PAPER}:212: \"all capability-aware methods outperformed ID-based methods in return and "
+          "task-specific metrics [...] CA(MLP) resulted in fewer steps per episode (lowest mean and variance) "
+          "across all team sizes, and outperformed both the other capability-based and communication-enabled "
+          "baselines\".",
+    "C3": f"{PAPER}:262 (Fig. 5 caption): \"policies that are only aware of capabilities (CA(MLP) and "
+          "CA(GNN)) outperformed policies that also communicated capabilities (CA+CC(GNN)) in terms of average "
+          "number of steps\".",
+    "C4": f"{PAPER}:540 (Fig. 12 caption): \"Policies with capability awareness outperform agent ID methods "
+          "at meeting the total material quota with a minimal number of steps when generalizing to new, large "
+          "team compositions. Capability-awareness methods without communication of capabilities (i.e. CA(MLP) "
+          "& CA(GNN)) outperform methods with capability communication for this task.\"",
+    "C5": f"{PAPER}:279-280: \"All policies except CA(MLP) performed comparably [...] Further, CA+CC(GNN) "
+          "and ID(GNN) perform similarly but marginally better than the other baselines.\"",
+    "C6": f"{PAPER}:312 (Fig. 7 caption): \"capability-based policies consistently outperformed ID-based "
+          "baselines in terms of average return [...] combining awareness and communication of capabilities "
+          "resulted in the best generalization performance\"; :288: \"CA+CC(GNN) in particular consistently "
+          "outperformed all other policies\".",
+    "C7": f"{PAPER}:319: \"Both GNN-based policies (CA(GNN) and CA+CC(GNN)) considerably outperform the "
+          "CA(MLP) policy [...] CA+CC(GNN) [...] consistently outperforms CA(GNN)\".",
+}
 
 
 def _pairs(kind: str, metric: str, winners, losers) -> list[Check]:
@@ -125,18 +174,21 @@ CLAIMS: tuple[Claim, ...] = (
         "hmt",
         "large-teams",
         (8, 10, 15),
-        "HMT, large teams (8, 10, 15): CA archs beat ID archs on steps.",
-        _unique(_pairs("better", "steps", CA_ARCHS, ID_ARCHS)),
+        "HMT, large teams (8, 10, 15): CA archs beat ID archs on steps; CA(MLP) and CA(GNN) beat CA+CC(GNN).",
+        _unique(_pairs("better", "steps", CA_ARCHS, ID_ARCHS)
+                + _pairs("better", "steps", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",))),
     ),
     Claim(
         "C5",
         "hsn",
         "train",
         (4,),
-        "HSN, training teams: every arch but CA(MLP) reaches comparable return; CA(MLP) is worse.",
+        "HSN, training teams: every arch but CA(MLP) reaches comparable return; CA(MLP) is worse; "
+        "CA+CC(GNN) and ID(GNN) are marginally better than the others.",
         _unique(
             [Check("comparable", "return", a, b) for i, a in enumerate(GOOD_HSN) for b in GOOD_HSN[i + 1 :]]
             + _pairs("better", "return", GOOD_HSN, ("ca_mlp",))
+            + _pairs("better", "return", ("ca_cc_gnn", "id_gnn"), ("id_mlp", "ca_gnn"))
         ),
     ),
     Claim(
@@ -160,6 +212,8 @@ CLAIMS: tuple[Claim, ...] = (
     ),
 )
 
+CLAIMS = tuple(replace(c, source=SOURCES[c.key]) for c in CLAIMS)
+
 
 @dataclass
 class CheckResult:
@@ -169,8 +223,9 @@ class CheckResult:
     verdict: str
     problems: list[str] = field(default_factory=list)  # missing runs / too few seeds
     margin: float | None = None
-    p_better: float | None = None  # one-sided permutation p of "A beats B" (and of "B beats A")
-    p_worse: float | None = None
+    p_holds: float | None = None   # p of the test whose rejection makes the check hold
+    p_fails: float | None = None   # p of the test whose rejection makes it fail, before correction
+    p_fails_holm: float | None = None  # p_fails, Holm-corrected across the claim's tested checks
 
     @property
     def note(self) -> str:
@@ -209,64 +264,85 @@ def _data_problems(claim: Claim, arch: str, metric: str, lookup: SeedLookup) -> 
     return problems
 
 
-def _verdict(check: Check, c: Comparison, margin: float, p_better: float | None, p_worse: float | None) -> str:
-    if np.isnan(c.low) or np.isnan(c.high):
-        return INCONCLUSIVE
+def _tests(check: Check, xs: list[np.ndarray], ys: list[np.ndarray], margin: float) -> tuple[float, float]:
+    """(p_holds, p_fails) of one check; see DECISION_RULES."""
+    higher = METRIC_BY_COLUMN[check.metric].higher_is_better
     if check.kind == "better":
-        if c.low > 0.5 and p_better is not None and p_better <= ALPHA:
-            return HOLDS
-        if c.high < 0.5 and p_worse is not None and p_worse <= ALPHA:
-            return FAILS
-        return INCONCLUSIVE
+        sign = 1.0 if higher else -1.0
+        return permutation_pvalues([sign * x for x in xs], [sign * y for y in ys])
     if check.kind == "comparable":
-        if -margin <= c.low and c.high <= margin:
-            return HOLDS
-        return FAILS if (c.low > margin or c.high < -margin) else INCONCLUSIVE
-    return HOLDS if c.high <= margin else FAILS if c.low > margin else INCONCLUSIVE  # no_worse
+        above_low, below_low = shifted_pvalues(xs, ys, -margin)
+        above_high, below_high = shifted_pvalues(xs, ys, margin)
+        return max(above_low, below_high), min(above_high, below_low)
+    worse, better = (xs, ys) if not higher else (ys, xs)  # w = mean(worse) - mean(better) > 0: A worse
+    above, below = shifted_pvalues(worse, better, margin)
+    return below, above
 
 
-def run_check(claim: Claim, check: Check, lookup: SeedLookup) -> CheckResult:
+def run_check(claim: Claim, check: Check, lookup: SeedLookup, with_ci: bool = True) -> CheckResult:
+    """One check's statistic (and its bootstrap CI, unless ``with_ci`` is off) and raw p-values.
+
+    The verdict set here is final for a check that cannot be tested (inconclusive); otherwise
+    ``decide`` sets it once the claim's p-values are corrected together.
+    """
     problems = _data_problems(claim, check.a, check.metric, lookup) + _data_problems(
         claim, check.b, check.metric, lookup
     )
     xs = [lookup.get((claim.env, claim.split, s, check.a, check.metric)) for s in claim.sizes]
     ys = [lookup.get((claim.env, claim.split, s, check.b, check.metric)) for s in claim.sizes]
     higher = METRIC_BY_COLUMN[check.metric].higher_is_better
-    statistic = "P(A > B)" if check.kind == "better" else "IQM(A) - IQM(B)"
+    if check.kind == "better":
+        statistic = "P(A > B)"
+    else:
+        statistic = "mean(B) - mean(A)" if check.kind == "no_worse" and higher else "mean(A) - mean(B)"
     if any(v is None for v in xs + ys):
         return CheckResult(check, statistic, None, INCONCLUSIVE, problems)
-    p_better = p_worse = None
-    if check.kind == "better":
-        sign = 1.0 if higher else -1.0
-        xs, ys = [sign * x for x in xs], [sign * y for y in ys]
-        value = probability_of_improvement(xs, ys)
-        if not problems:
-            p_better, p_worse = permutation_pvalue(xs, ys), permutation_pvalue(ys, xs)
-        margin = 0.0
-    else:
-        value = iqm_difference(xs, ys)
-        margin = COMPARABLE_MARGIN * abs(float(iqm(np.concatenate(ys))))
-        if check.kind == "no_worse" and higher:  # positive difference = A worse
-            value = Comparison(-value.estimate, -value.high, -value.low)
-            statistic = "IQM(B) - IQM(A)"
-    verdict = INCONCLUSIVE if problems else _verdict(check, value, margin, p_better, p_worse)
-    return CheckResult(check, statistic, value, verdict, problems, None if check.kind == "better" else margin,
-                       p_better, p_worse)
+    margin = None
+    if check.kind != "better":
+        margin = COMPARABLE_MARGIN * abs(float(np.mean([np.mean(y) for y in ys])))
+    value = None
+    if with_ci:
+        if check.kind == "better":
+            sign = 1.0 if higher else -1.0
+            value = probability_of_improvement([sign * x for x in xs], [sign * y for y in ys])
+        elif statistic == "mean(B) - mean(A)":
+            value = mean_difference(ys, xs)
+        else:
+            value = mean_difference(xs, ys)
+    if problems:
+        return CheckResult(check, statistic, value, INCONCLUSIVE, problems, margin)
+    p_holds, p_fails = _tests(check, xs, ys, margin or 0.0)
+    return CheckResult(check, statistic, value, INCONCLUSIVE, problems, margin, p_holds, p_fails)
 
 
-def evaluate_claims(scores: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> list[ClaimResult]:
-    lookup = seed_lookup(scores)
-    results = []
-    for claim in claims:
-        checks = [run_check(claim, c, lookup) for c in claim.checks]
-        verdicts = {r.verdict for r in checks}
-        verdict = HOLDS if verdicts == {HOLDS} else FAILS if FAILS in verdicts else INCONCLUSIVE
-        reasons = []
-        for r in checks:
-            if r.verdict == INCONCLUSIVE:
-                reasons += r.problems or [f"CI too wide to decide: {r.check.describe()}"]
-        results.append(ClaimResult(claim, verdict, list(dict.fromkeys(reasons)), checks))
-    return results
+def _p(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3g}"
+
+
+def decide(claim: Claim, checks: list[CheckResult]) -> ClaimResult:
+    """The claim's verdict from its checks' p-values: IUT for "holds", Holm for "does not hold"."""
+    tested = [r for r in checks if r.p_fails is not None]
+    for r, adjusted in zip(tested, holm([r.p_fails for r in tested])):
+        r.p_fails_holm = adjusted
+        r.verdict = HOLDS if r.p_holds <= ALPHA else FAILS if adjusted <= ALPHA else INCONCLUSIVE
+    verdicts = {r.verdict for r in checks}
+    verdict = HOLDS if verdicts == {HOLDS} else FAILS if FAILS in verdicts else INCONCLUSIVE
+    reasons = []
+    for r in checks:
+        if r.verdict == FAILS:
+            reasons.append(f"fails: {r.check.describe()} (p(fails) = {_p(r.p_fails)}, Holm-corrected "
+                           f"over {len(tested)} checks: {_p(r.p_fails_holm)})")
+        elif r.verdict == INCONCLUSIVE and verdict != FAILS:
+            reasons += r.problems or [f"not decided at {ALPHA}: {r.check.describe()} (p(holds) = "
+                                      f"{_p(r.p_holds)}, corrected p(fails) = {_p(r.p_fails_holm)})"]
+    return ClaimResult(claim, verdict, list(dict.fromkeys(reasons)), checks)
+
+
+def evaluate_claims(scores: pd.DataFrame | SeedLookup, claims: tuple[Claim, ...] = CLAIMS,
+                    with_ci: bool = True) -> list[ClaimResult]:
+    """Every claim's verdict from seed scores (a ``seed_scores`` table, or its ``seed_lookup``)."""
+    lookup = scores if isinstance(scores, dict) else seed_lookup(scores)
+    return [decide(claim, [run_check(claim, c, lookup, with_ci) for c in claim.checks]) for claim in claims]
 
 
 # --- claims.md ------------------------------------------------------------------------------
@@ -307,18 +383,21 @@ def render_claims(results: list[ClaimResult], preliminary: dict[str, str | None]
     for r in results:
         c = r.claim
         sizes = ", ".join(map(str, c.sizes))
-        lines += [f"## {c.key}: {labelled(r, preliminary)}", "", f"> {c.text}", "",
-                  f"{ENV_TITLE.get(c.env, c.env)}, split `{c.split}` ({SPLIT_TITLE.get(c.split, c.split)}), "
+        lines += [f"## {c.key}: {labelled(r, preliminary)}", "", f"> {c.text}", ""]
+        if c.source:
+            lines += [f"The paper: {c.source}", ""]
+        lines += [f"{ENV_TITLE.get(c.env, c.env)}, split `{c.split}` ({SPLIT_TITLE.get(c.split, c.split)}), "
                   f"team sizes {sizes}.", ""]
         if r.reasons:
-            lines += ["Why inconclusive:", ""] + [f"- {reason}" for reason in r.reasons] + [""]
-        lines += ["| check | statistic | estimate | 95% CI | p (A beats B / B beats A) | verdict | note |",
-                  "|---|---|---|---|---|---|---|"]
+            title = "Why it does not hold:" if r.verdict == FAILS else "Why inconclusive:"
+            lines += [title, ""] + [f"- {reason}" for reason in r.reasons] + [""]
+        lines += ["| check | statistic | estimate | 95% CI | p(holds) | p(fails) | p(fails), Holm | verdict | note |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for cr in r.checks:
             v = cr.value
             est = _fmt(v.estimate) if v else "n/a"
             ci = f"[{_fmt(v.low)}, {_fmt(v.high)}]" if v else "n/a"
-            p = f"{_fmt(cr.p_better)} / {_fmt(cr.p_worse)}" if cr.p_better is not None else "-"
-            lines.append(f"| {cr.check.describe()} | {cr.statistic} | {est} | {ci} | {p} | {cr.verdict} | {cr.note} |")
+            ps = " | ".join(_fmt(x) if x is not None else "-" for x in (cr.p_holds, cr.p_fails, cr.p_fails_holm))
+            lines.append(f"| {cr.check.describe()} | {cr.statistic} | {est} | {ci} | {ps} | {cr.verdict} | {cr.note} |")
         lines.append("")
     return "\n".join(lines)

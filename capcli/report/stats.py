@@ -9,6 +9,7 @@ bootstrap over seeds that resamples each arch and team size independently (strat
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -254,44 +255,112 @@ def iqm_difference(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> Compar
     return Comparison(estimate, low, high)
 
 
+def mean_difference(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> Comparison:
+    """Mean over tasks of mean(X) - mean(Y) of the seed scores, with a stratified bootstrap CI.
+
+    The statistic of the "comparable" and "no more than" checks: its permutation test by shift
+    (``shifted_pvalues``) tests the same quantity that the CI shows.
+    """
+    tasks = len(xs)
+
+    def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
+        return sum(np.mean(samples[t], axis=-1) - np.mean(samples[tasks + t], axis=-1) for t in range(tasks)) / tasks
+
+    estimate = float(statistic(*xs, *ys))
+    low, high = bootstrap_ci([*xs, *ys], statistic)
+    return Comparison(estimate, low, high)
+
+
 EXACT_LIMIT = 200_000  # labelings enumerated exactly up to this many; sampled beyond
 N_PERMUTATIONS = 20_000
+_TIE = 1e-9  # relative tolerance for "at least as extreme": float noise in a sum is not evidence
 
 
-def _task_null(x: np.ndarray, y: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """P(X > Y) of every relabelling of one task's pooled seed scores (or of a random sample)."""
+@functools.lru_cache(maxsize=64)
+def _relabellings(total: int, n: int) -> np.ndarray:
+    """Every labelling of ``n`` of ``total`` seeds as A, or a fixed random sample of them, as
+    0/1 masks (labellings x total).
+
+    A fixed sample (seeded) is as valid as a fresh one for every test, and cached it makes a
+    calibration of thousands of tests cheap.
+    """
     from itertools import combinations
     from math import comb
 
-    pooled, n = np.concatenate([x, y]), len(x)
-    total = len(pooled)
     if comb(total, n) <= 5_000:
         picks = np.array(list(combinations(range(total), n)))
         mask = np.zeros((len(picks), total), bool)
         np.put_along_axis(mask, picks, True, axis=1)
     else:
-        mask = rng.permuted(np.tile(np.arange(total) < n, (N_PERMUTATIONS, 1)), axis=1)
-    order = np.argsort(~mask, axis=1, kind="stable")  # the A-labelled scores first
-    relabelled = pooled[order]
-    return _prob_greater(relabelled[:, :n], relabelled[:, n:])
+        mask = _rng().permuted(np.tile(np.arange(total) < n, (N_PERMUTATIONS, 1)), axis=1)
+    mask = mask.astype(float)
+    mask.setflags(write=False)
+    return mask
 
 
-def permutation_pvalue(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> float:
-    """One-sided p-value of "A beats B": seeds relabelled within each task (stratified).
+def _task_null(x: np.ndarray, y: np.ndarray, statistic: str) -> np.ndarray:
+    """The statistic of every relabelling of one task's pooled seed scores (or a random sample)."""
+    pooled, n = np.concatenate([x, y]), len(x)
+    m = len(pooled) - n
+    mask = _relabellings(len(pooled), n)
+    if statistic == "mean":
+        a_sum = mask @ pooled
+        return a_sum / n - (pooled.sum() - a_sum) / m
+    # P(A > B) + 0.5 P(A = B) is Mann-Whitney's U / (n m), and U is A's rank sum (midranks for
+    # ties) less n (n + 1) / 2: one product per relabelling instead of n x m comparisons.
+    ranks = stats.rankdata(pooled)
+    return (mask @ ranks - n * (n + 1) / 2) / (n * m)
 
-    Statistic: P(A > B) averaged over tasks, as in ``probability_of_improvement``. Exact (every
-    relabelling) while that is cheap, Monte Carlo otherwise. Unlike a percentile bootstrap with
-    3 seeds, this keeps the chance of a verdict under no effect at 5% per direction: 3 vs 3 seeds
-    all in one order is the smallest p possible, 1/20.
-    """
-    rng = _rng()
-    observed = float(np.mean([_prob_greater(x, y) for x, y in zip(xs, ys)]))
-    nulls = [_task_null(np.asarray(x, float), np.asarray(y, float), rng) for x, y in zip(xs, ys)]
+
+def _combined_null(nulls: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
+    """The mean over tasks of independent relabellings per task: exact while cheap, else sampled."""
     if np.prod([float(len(n)) for n in nulls]) <= EXACT_LIMIT:
         total = np.zeros(1)
         for n in nulls:  # every combination of the tasks' relabellings
             total = (total[:, None] + n[None, :]).ravel()
     else:
         total = sum(rng.choice(n, N_PERMUTATIONS) for n in nulls)
-    mean = total / len(nulls)
-    return float(np.mean(mean >= observed - 1e-12))
+    return total / len(nulls)
+
+
+def permutation_pvalues(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray],
+                        statistic: str = "prob") -> tuple[float, float]:
+    """One-sided p-values (A above B, A below B) of a stratified permutation test.
+
+    Seeds are relabelled within each task (team size). ``statistic``: ``"prob"``, P(A > B)
+    averaged over tasks (as in ``probability_of_improvement``), or ``"mean"``, the mean over
+    tasks of mean(A) - mean(B). Exact (every relabelling) while that is cheap, Monte Carlo
+    otherwise. 3 vs 3 seeds all in one order is the smallest p possible at one task, 1/20.
+    """
+    rng = _rng()
+    xs = [np.asarray(x, float) for x in xs]
+    ys = [np.asarray(y, float) for y in ys]
+    per_task = _prob_greater if statistic == "prob" else (lambda x, y: np.mean(x) - np.mean(y))
+    observed = float(np.mean([per_task(x, y) for x, y in zip(xs, ys)]))
+    null = _combined_null([_task_null(x, y, statistic) for x, y in zip(xs, ys)], rng)
+    tol = _TIE * max(1.0, abs(observed))
+    return float(np.mean(null >= observed - tol)), float(np.mean(null <= observed + tol))
+
+
+def permutation_pvalue(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> float:
+    """One-sided p-value of "A beats B" (P(A > B), stratified permutation test)."""
+    return permutation_pvalues(xs, ys)[0]
+
+
+def shifted_pvalues(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], shift: float) -> tuple[float, float]:
+    """p-values of "mean(A) - mean(B) > shift" and of "< shift": a permutation test of A - shift
+    against B (under a location shift, A - shift and B are exchangeable when the difference is
+    exactly ``shift``, the boundary of both one-sided nulls)."""
+    return permutation_pvalues([np.asarray(x, float) - shift for x in xs], ys, statistic="mean")
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values (1979): family-wise error <= alpha under any dependence."""
+    p = np.asarray(pvalues, float)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.empty_like(p)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(p) - rank) * p[i]))
+        adjusted[i] = running
+    return adjusted.tolist()
