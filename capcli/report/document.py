@@ -106,8 +106,11 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         "(scipy.stats.bootstrap, 2000 resamples, fixed seed). With one seed there is no CI. With few "
         "seeds a percentile bootstrap CI is too narrow: in a simulation with normal seed scores it "
         "covered the true mean 76% of the time with 3 seeds and 89% with 10 (tests/test_report_stats.py). "
-        "Read it as a description of the seeds; the claims add a permutation test so that their "
-        "verdicts stay valid with 3 seeds, and more seeds make every statement firmer.", "",
+        "Read it as a description of the seeds. The claims never decide by a CI: every check is a "
+        "permutation test with a p-value, a claim holds only when every check holds, and it does not "
+        "hold only when a check fails after Holm's correction across the claim's checks, so the "
+        "verdicts keep their 5% error rates with 3 seeds (`capcli report calibrate` measures them). "
+        "More seeds make more verdicts decided.", "",
         "## Figures", "",
     ]
     for f in figures:
