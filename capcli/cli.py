@@ -311,8 +311,17 @@ def report(
         None, "--experiment", help="Experiment to report (default: the only one, or 'default')."
     ),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default STORE/<experiment>/report)."),
+    allow_unfinished: bool = typer.Option(
+        False, "--allow-unfinished",
+        help="Pool runs that are not done (running, interrupted, failed); REPORT.md lists them at the top."),
+    allow_partial: bool = typer.Option(
+        False, "--allow-partial",
+        help="Pool episode files rewritten by `capcli store repair` or short of episodes; REPORT.md lists them."),
 ) -> None:
-    """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store."""
+    """Tables, figures and a verdict on each of the paper's claims, from the finished runs in the store.
+
+    Refused, with the runs named: a run without a readable config.yaml, a store with no config at all,
+    a run that is not done and a repaired or short episode file (the last two unless a flag lets them in)."""
     from capcli.report import build_report
     from capcli.report.load import resolve_experiment
 
@@ -321,7 +330,14 @@ def report(
         raise UserError(f"--out {target} is a file; point --out at a folder (it is created if missing)")
     existed = target.exists()
     try:
-        out_dir = build_report(store=store, experiment=experiment, out=out)
+        out_dir = build_report(store=store, experiment=experiment, out=out, allow_unfinished=allow_unfinished,
+                               allow_partial=allow_partial)
+    except UserError:
+        if not existed:  # a refused report leaves no folder behind
+            import shutil
+
+            shutil.rmtree(target, ignore_errors=True)
+        raise
     except OSError as err:
         if not existed:  # never leave a partial report folder behind
             import shutil

@@ -12,6 +12,8 @@ EPISODE_STEPS: dict[str, int] = {"hsn": 81, "hmt": 100}
 """Decision steps per episode (the time limit)."""
 CAP_DIMS: dict[str, int] = {"hsn": 1, "hmt": 2}
 """Capability dims per robot: HSN sensing radius; HMT (lumber, concrete) capacity."""
+PAPER_TOTAL_STEPS: dict[str, int] = {"hsn": 20_000_000, "hmt": 40_000_000}
+"""The paper's training budget per run, in env steps: what a report's budget share is measured against."""
 
 ARCHS: tuple[str, ...] = ("id_mlp", "id_gnn", "ca_mlp", "ca_gnn", "ca_cc_gnn")
 """Architectures in the study's order (ID baselines first)."""

@@ -31,8 +31,10 @@ def test_every_option_composes(group, option):
 
 
 def test_yaml_restates_no_default():
-    """A group option's YAML holds only what it changes: no value equal to the dataclass default."""
-    defaults = dataclasses.asdict(TrainConfig())
+    """A group option's YAML holds only what it changes: no value equal to the dataclass default (the field's
+    own default: env.paper_total_steps defaults to None, which ``__post_init__`` fills from capcli.study)."""
+    defaults = {f.name: {g.name: g.default for g in dataclasses.fields(f.default_factory())}
+                for f in dataclasses.fields(TrainConfig) if f.name in ("env", "arch", "algo")}
     for group in ("env", "arch", "algo"):
         for option in group_options(group):
             values = yaml.safe_load((conf_dir() / group / f"{option}.yaml").read_text())
@@ -49,3 +51,15 @@ def test_paper_experiment_takes_the_env_budget():
     assert compose(["experiment=paper", "env=hmt"]).algo.total_steps == 40_000_000
     assert compose(["experiment=paper", "env=hsn"]).algo.total_steps == 20_000_000
     assert compose(["experiment=paper"]).algo.advantage == "nstep"
+
+
+def test_paper_budget_of_a_config_built_in_python_is_the_envs():
+    """Without Hydra (no conf/env/*.yaml) each env still gets the study's budget, not one shared default."""
+    from capcli.orchestration.schema import EnvConfig
+    from capcli.study import PAPER_TOTAL_STEPS
+
+    assert EnvConfig(name="hmt").paper_total_steps == 40_000_000 == PAPER_TOTAL_STEPS["hmt"]
+    assert EnvConfig(name="hsn").paper_total_steps == 20_000_000 == PAPER_TOTAL_STEPS["hsn"]
+    assert EnvConfig(name="hmt", paper_total_steps=5).paper_total_steps == 5
+    assert compose(["env=hmt"]).env.paper_total_steps == 40_000_000
+    assert compose(["env=hsn"]).env.paper_total_steps == 20_000_000

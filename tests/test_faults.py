@@ -280,6 +280,8 @@ def test_read_only_store_serves_readers(store, tmp_path):
         no_traceback(report)
         out = tmp_path / "elsewhere"
         report = cli("report", "--store", str(store), "--out", str(out))
+        assert report.exit_code == 2 and "not done" in report.output  # the run reads as interrupted
+        report = cli("report", "--store", str(store), "--out", str(out), "--allow-unfinished")
         assert report.exit_code == 0, report.output
         assert (out / "REPORT.md").is_file()
     finally:

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from capcli.cli import app
 from capcli.report import build_report
-from capcli.report._synth import synth_episodes, write_store
+from capcli.report._synth import synth_episodes, write_run_record, write_store
 from capcli.report.figures import write_figures
 from capcli.report.spec import ARCH_COLOUR
 from capcli.store.episodes import write_episode_file
@@ -126,6 +126,7 @@ def test_known_values_from_mcap_files(tmp_path):
         df = synth_episodes("hsn", "ca_gnn", seed, "train", teams=2, episodes=2)
         df["return"] = mean + np.array([-0.5, 0.5, -1.0, 1.0])
         df["connected_final"] = [True, False, False, False]
+        write_run_record(tmp_path, "exp", "hsn", "ca_gnn", seed)
         path = RunDir.of(tmp_path, "exp", "hsn", "ca_gnn", seed).path / "eval" / "train.mcap"
         rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
         write_episode_file(path, {"experiment": "exp", "env": "hsn", "arch": "ca_gnn", "seed": seed, "split": "train"},

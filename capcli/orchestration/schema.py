@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from capcli.store.runs import check_name
+from capcli.study import PAPER_TOTAL_STEPS
 
 ENV_VARIANTS = {"hsn": ("paper", "reference"), "hmt": ("paper", "reference", "per_unit")}
 """Reward rules each env knows (the envs check the same at construction; this fails at composition)."""
@@ -47,15 +48,19 @@ class EnvConfig:
     """Communication radius for the GNN graph; None = fully connected."""
     safety: bool = True
     """HSN only: barrier-certificate collision filter (ignored by HMT)."""
-    paper_total_steps: int = 20_000_000
-    """The paper's training budget for this env (used by experiment=paper)."""
+    paper_total_steps: Optional[int] = None
+    """The paper's training budget for this env (used by experiment=paper); None = the study's fact for
+    ``name`` (``capcli.study.PAPER_TOTAL_STEPS``: HSN 20M, HMT 40M), so a config built in Python gets its env's."""
 
     def __post_init__(self) -> None:
         check_name("env.name", self.name)
         _check(self.team_size >= 1, "env.team_size", ">= 1", self.team_size)
         _check(self.comm_radius is None or (_finite(self.comm_radius) and self.comm_radius > 0),
                "env.comm_radius", "null or a finite number > 0", self.comm_radius)
-        _check(self.paper_total_steps >= 1, "env.paper_total_steps", ">= 1", self.paper_total_steps)
+        if self.paper_total_steps is None:
+            self.paper_total_steps = PAPER_TOTAL_STEPS.get(self.name)
+        _check(self.paper_total_steps is None or self.paper_total_steps >= 1, "env.paper_total_steps", ">= 1",
+               self.paper_total_steps)
         variants = ENV_VARIANTS.get(self.name)
         _check(variants is None or self.variant in variants, "env.variant",
                f"one of {list(variants or ())} for env {self.name}", self.variant)

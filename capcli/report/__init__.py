@@ -1,9 +1,11 @@
 """``capcli report``: MCAP episodes -> pandas -> tables, statistics over seeds, figures, claims.
 
 ``build_report(store, experiment, out)`` re-runs on whatever the store holds: missing runs and
-splits are listed and unreadable files named, never fatal. Parts: ``load`` (store -> frames),
-``stats`` (seed scores, bootstrap CIs, comparisons), ``tables``, ``figures``, ``claims``,
-``document`` (REPORT.md); ``spec`` holds the archs' order, labels and colours and the metrics.
+splits are listed and unreadable files named, never fatal. What it cannot vouch for is refused
+(``load.refuse_unvouched``): runs without a readable config, runs not done and partial episode
+files, the last two unless ``allow_unfinished`` / ``allow_partial`` let them in with a label.
+Parts: ``load`` (store -> frames), ``stats`` (seed scores, bootstrap CIs, comparisons), ``tables``,
+``figures``, ``claims``, ``document`` (REPORT.md); ``spec`` holds the archs' order, labels and colours and the metrics.
 """
 
 from __future__ import annotations
@@ -16,17 +18,21 @@ from capcli.store.atomic import atomic_write_text
 __all__ = ["build_report"]
 
 
-def build_report(store: Path, experiment: str | None = None, out: Path | None = None) -> Path:
-    """Write the report of one experiment into ``out`` (default STORE/<experiment>/report); returns it."""
+def build_report(store: Path, experiment: str | None = None, out: Path | None = None,
+                 allow_unfinished: bool = False, allow_partial: bool = False) -> Path:
+    """Write the report of one experiment into ``out`` (default STORE/<experiment>/report); returns it.
+    ``allow_unfinished``: pool runs that are not done; ``allow_partial``: pool repaired or short episode
+    files; either way REPORT.md lists them at a glance."""
     from capcli.report import claims, document, figures, load, setup, stats, tables
 
     start = time.perf_counter()
     store = Path(store)
     name = load.resolve_experiment(store, experiment)
     out = Path(out) if out is not None else store / name / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)  # a read-only store says so first; the CLI removes it on refusal
 
     data = load.load_store(store, name)
+    load.refuse_unvouched(data, allow_unfinished, allow_partial)  # refused before anything is written
     setup.check_setups(data.setups, name)  # mixed setups are refused before anything is written
     setup.check_evaluations(data.evals, name)
     setups = setup.env_setups(data.setups, data.evals)
@@ -36,7 +42,10 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     figs = figures.write_figures(data.episodes, data.curves, out)
     results = claims.evaluate_claims(scores)
     preliminary = {env: s.preliminary for env, s in setups.items()}
-    claims_md = claims.render_claims(results, preliminary, setup.render_setups(setups))
+    setup_md = setup.render_setups(setups)
+    if data.caveats:  # claims.md carries what REPORT.md says at a glance
+        setup_md += "\n\n" + "\n".join(f"- {c}" for c in data.caveats)
+    claims_md = claims.render_claims(results, preliminary, setup_md)
     atomic_write_text(out / "claims.md", claims_md)
     report = document.render_report(data, summary, figs, results, claims_md, out, time.perf_counter() - start,
                                     setups)

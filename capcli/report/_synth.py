@@ -1,8 +1,9 @@
 """Synthetic episode data with known effects, for tests and the report benchmark.
 
 ``python -m capcli.report._synth STORE [--teams 100 --episodes 10 --seeds 3]`` writes a full
-sweep's episode files (2 envs x 5 archs x seeds x 4 splits) plus training curves, so
-``capcli report --store STORE`` can be timed without training anything.
+sweep's episode files (2 envs x 5 archs x seeds x 4 splits) plus training curves, and each run's
+config.yaml, a ``done`` run.json and a (stand-in) final checkpoint, so ``capcli report --store STORE``
+can be timed without training anything.
 """
 
 from __future__ import annotations
@@ -127,6 +128,31 @@ def write_progress(path: Path, env: str, arch: str, seed: int, updates: int = 50
     )
 
 
+SYNTH_STEPS = 2_000_000
+"""The budget the synthetic runs claim (their config's algo.total_steps and run.json's steps)."""
+
+
+def write_run_record(root: Path, experiment: str, env: str, arch: str, seed: int, status: str = "done",
+                     steps: int = SYNTH_STEPS, revision: str | None = None) -> Path:
+    """A run folder's config.yaml (the schema's defaults for env/arch/seed), run.json and final checkpoint
+    (bytes with their checksum sidecar, which is all the store checks), as ``capcli train`` leaves them."""
+    from capcli import __version__
+    from capcli.orchestration.schema import AlgoConfig, ArchConfig, EnvConfig, ExperimentConfig, TrainConfig
+    from capcli.provenance import git_revision
+    from capcli.store.checksum import write_checked
+    from capcli.store.runs import RunDir, write_config
+
+    run = RunDir.of(root, experiment, env, arch, seed)
+    run.path.mkdir(parents=True, exist_ok=True)
+    write_config(run.path, TrainConfig(env=EnvConfig(name=env), arch=ArchConfig(name=arch),
+                                       algo=AlgoConfig(total_steps=SYNTH_STEPS),
+                                       experiment=ExperimentConfig(name=experiment), seed=seed))
+    write_checked(run.final_checkpoint, f"synthetic {run.name}".encode())
+    run.write_status(status, steps=steps, updates=steps // 4096, capcli=__version__,
+                     git_rev=git_revision() if revision is None else revision)
+    return run.path
+
+
 def write_store(
     root: Path,
     seeds: int = 3,
@@ -137,8 +163,10 @@ def write_store(
     envs=("hmt", "hsn"),
     archs=ARCH_ORDER,
     splits=tuple(TEAM_SIZES),
+    records: bool = True,
 ) -> list[Path]:
-    """A synthetic result store: eval/<split>.mcap per run and split, train/progress.csv per run."""
+    """A synthetic result store: eval/<split>.mcap per run and split, train/progress.csv per run, and
+    (``records``) each run's config.yaml, run.json and final checkpoint (``write_run_record``)."""
     from capcli.store.episodes import write_episode_file
     from capcli.store.runs import RunDir
 
@@ -147,6 +175,8 @@ def write_store(
         for arch in archs:
             for seed in range(seeds):
                 run = RunDir.of(root, experiment, env, arch, seed)
+                if records:
+                    write_run_record(root, experiment, env, arch, seed)
                 write_progress(run.progress_csv, env, arch, seed)
                 for split in splits:
                     if not applies(env, split, arch):

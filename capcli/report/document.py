@@ -77,6 +77,7 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         f"- holds: {_glance(claims, HOLDS, preliminary)}",
         f"- does not hold: {_glance(claims, FAILS, preliminary)}",
         f"- inconclusive: {_glance(claims, INCONCLUSIVE, preliminary)}",
+        *(f"- {caveat}" for caveat in data.caveats),  # runs and files pooled by a flag; mixed revisions
         "",
         "## What produced these numbers", "",
         render_setups(setups), "",

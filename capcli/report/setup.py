@@ -20,11 +20,14 @@ import pandas as pd
 
 from capcli.errors import UserError
 from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, arch_sort_key
+from capcli.study import PAPER_TOTAL_STEPS
 
 SETUP_GROUPS = ("env", "arch", "algo")
 NOT_SETUP = frozenset({"env.name", "arch.name", "algo.name", "algo.checkpoint_every", "algo.log_every",
-                       "algo.log_stdout"})
-"""Keys of the setup groups that do not change what a run learns, or that vary by design."""
+                       "algo.log_stdout", "env.paper_total_steps"})
+"""Keys of the setup groups that do not change what a run learns, or that vary by design. The paper's
+budget is a label, not a setting: the report takes it from the study (``capcli.study.PAPER_TOTAL_STEPS``)
+whatever a config says, since configs built before the study knew each env's budget say 20M for HMT."""
 EVAL_KEYS = ("split_seed", "sizes", "teams_per_size", "episodes_per_team", "stochastic")
 
 
@@ -80,10 +83,15 @@ def run_setups(runs: list, configs: dict[str, dict], records: dict[str, dict]) -
         flat = {**defaults, **_flatten({g: config.get(g) or {} for g in SETUP_GROUPS})}
         record = records.get(run.name, {})
         rows.append({"run": run.name, "env": run.env, "arch": run.arch, "seed": run.seed,
-                     "capcli": str(record.get("capcli", "?")), "git_rev": str(record.get("git_rev", "?")),
+                     "capcli": str(record.get("capcli", "?")), "git_rev": revision(record),
                      "steps_done": record.get("steps"),
                      **{k: _hashable(v) for k, v in flat.items() if k not in NOT_SETUP}})
     return pd.DataFrame(rows)
+
+
+def revision(record: dict) -> str:
+    """The capcli revision a run was trained at, as its run.json records it ('?' when it does not)."""
+    return str(record.get("git_rev") or record.get("revision") or "?")
 
 
 def setup_keys(frame: pd.DataFrame) -> list[str]:
@@ -131,6 +139,16 @@ def eval_settings(metadata: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def expected_episodes(metadata: dict[str, Any]) -> int | None:
+    """How many episodes an episode file was written to hold: teams x episodes per team over its sizes,
+    else its ``num_episodes`` (unless ``capcli store repair`` rewrote that to the salvaged count)."""
+    teams, per_team = metadata.get("teams"), metadata.get("episodes_per_team")
+    if isinstance(teams, dict) and teams and isinstance(per_team, int):
+        return sum(len(t.get("ids", [])) for t in teams.values() if isinstance(t, dict)) * per_team
+    count = metadata.get("num_episodes")
+    return count if isinstance(count, int) and not metadata.get("repaired_from") else None
+
+
 def check_evaluations(evals: pd.DataFrame, experiment: str) -> None:
     """UserError when the episode files of one env and split were written with different settings."""
     if evals.empty:
@@ -166,8 +184,8 @@ class EnvSetup:
 
     @property
     def paper_budget(self) -> int | None:
-        value = self.setup.get("env.paper_total_steps")
-        return int(value) if value else None
+        """The study's fact for this env (``capcli.study.PAPER_TOTAL_STEPS``), never a config's default."""
+        return PAPER_TOTAL_STEPS.get(self.env)
 
     @property
     def budget_share(self) -> float | None:
