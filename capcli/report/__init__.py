@@ -32,9 +32,8 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     out.mkdir(parents=True, exist_ok=True)  # a read-only store says so first; the CLI removes it on refusal
 
     data = load.load_store(store, name)
-    load.refuse_unvouched(data, allow_unfinished, allow_partial)  # refused before anything is written
-    setup.check_setups(data.setups, name)  # mixed setups are refused before anything is written
-    setup.check_evaluations(data.evals, name)
+    # refused before anything is written: unvouched runs and files, mixed setups and evaluation settings
+    load.refuse_unvouched(data, allow_unfinished, allow_partial)
     setups = setup.env_setups(data.setups, data.evals)
     scores = stats.seed_scores(data.episodes)
     summary = tables.study_order(stats.summarise(scores, stats.episode_spread(data.episodes)))

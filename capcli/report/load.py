@@ -23,7 +23,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from capcli.errors import UserError
-from capcli.report.setup import SETUP_GROUPS, eval_settings, expected_episodes, revision, run_setups
+from capcli.report.setup import (
+    SETUP_GROUPS,
+    check_evaluations,
+    check_setups,
+    eval_settings,
+    expected_episodes,
+    revision,
+    run_setups,
+)
 from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
 from capcli.store.episodes import concat_episode_tables, read_episode_table, read_metadata
 from capcli.store.runs import RETURN_KEY, STEP_KEY, CorruptRunError, RunDir, episode_key, find_runs
@@ -259,8 +267,11 @@ def read_config(run: RunDir) -> tuple[dict | None, str]:
 
 
 def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_partial: bool = False) -> None:
-    """UserError for the first kind of run or file the report cannot vouch for; what a flag lets in, and runs
-    from several revisions, become ``data.caveats`` (REPORT.md's at-a-glance list)."""
+    """UserError for the first kind of run or file the report cannot vouch for, in this order: runs without
+    a readable config, runs not done, mixed setups (``check_setups``), mixed evaluation settings
+    (``check_evaluations``: a file evaluated with fewer teams says so, rather than reading as short),
+    repaired or short files. What a flag lets in, and runs from several revisions, become
+    ``data.caveats`` (REPORT.md's at-a-glance list)."""
     by_name = {run.name: run for run in data.runs}
     where = f"the store {data.store}"
     if data.runs and len(data.bad_configs) == len(data.runs):
@@ -296,6 +307,8 @@ def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_part
         data.caveats.append(
             f"**{_count(len(unfinished), 'run')} not done, pooled anyway** (`--allow-unfinished`): "
             + "; ".join(f"{run.name} ({_unfinished(run, data)})" for run in unfinished))
+    check_setups(data.setups, data.experiment)
+    check_evaluations(data.evals, data.experiment)
     partial = _partial_files(data)
     if partial:
         if not allow_partial:
