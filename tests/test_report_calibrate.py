@@ -43,9 +43,10 @@ def test_comparable_check_holds_fails_and_abstains():
             lookup[("hsn", "train", size, "ca_gnn", "return")] = -10 + shift + rng.normal(0, 0.05, 3)
         return claims.decide(claim, [claims.run_check(claim, check, lookup)]).verdict
 
-    assert verdict(0.0) == claims.HOLDS       # well inside the margin of 1.0
+    # the margin is 10% of the pair's mean, |-10 + shift / 2|: 0.95 at shift = 1 / 1.05
+    assert verdict(0.0) == claims.HOLDS       # well inside the margin
     assert verdict(3.0) == claims.FAILS       # far outside it
-    assert verdict(1.0) == claims.INCONCLUSIVE  # on the margin: neither is shown
+    assert verdict(1 / 1.05) == claims.INCONCLUSIVE  # on the margin: neither is shown
 
 
 def test_one_failing_check_among_many_needs_holm():
@@ -109,3 +110,16 @@ def test_calibrate_cli_json_and_errors():
     bad = runner.invoke(app, ["report", "calibrate", "--effect", "huge"])
     assert bad.exit_code != 0 and "--effect must be one of null, margin, paper" in bad.output
     assert "Traceback" not in bad.output
+
+
+def test_margin_means_of_c5_keep_its_comparable_group_on_the_margin():
+    """C5 says four archs are comparable, two of them marginally better: at the margin those two
+    lead the other two by exactly one margin, and CA(MLP) is far below all four."""
+    spread = cal.Spread.read()
+    c5 = [c for c in claims.CLAIMS if c.key == "C5"][0]
+    means = cal._true_means(c5, spread, "margin")
+    m = {arch: means[(4, arch, "return")] for arch in ("id_mlp", "id_gnn", "ca_mlp", "ca_gnn", "ca_cc_gnn")}
+    assert m["ca_cc_gnn"] == pytest.approx(m["id_gnn"]) and m["id_mlp"] == pytest.approx(m["ca_gnn"])
+    # "comparable" takes its margin from the pair's mean
+    assert m["ca_cc_gnn"] - m["id_mlp"] == pytest.approx(0.1 * abs(m["ca_cc_gnn"] + m["id_mlp"]) / 2)
+    assert min(m["id_mlp"], m["ca_gnn"]) - m["ca_mlp"] > 3 * spread.sd[("hsn", "train", 4, "return")]

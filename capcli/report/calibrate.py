@@ -86,9 +86,19 @@ class Spread:
         return float(np.mean(list(self.means[key].values())))
 
 
+def _comparable_archs(claim: engine.Claim, metric: str) -> set[str]:
+    return {a for c in claim.checks if c.metric == metric and c.kind == "comparable" for a in (c.a, c.b)}
+
+
 def _levels(claim: engine.Claim, metric: str) -> dict[str, int]:
-    """Each arch's rank in the claim's "beats" order on ``metric`` (0 = beats nobody)."""
-    edges = [(c.a, c.b) for c in claim.checks if c.kind == "better" and c.metric == metric]
+    """Each arch's rank in the claim's "beats" order on ``metric`` (0 = beats nobody).
+
+    "Beats" pairs inside a comparable group (C5's "marginally better") are left out: those
+    archs must stay within the margin of each other, which ``_offsets`` takes care of.
+    """
+    inside = _comparable_archs(claim, metric)
+    edges = [(c.a, c.b) for c in claim.checks if c.kind == "better" and c.metric == metric
+             and not (c.a in inside and c.b in inside)]
     archs = {a for c in claim.checks for a in (c.a, c.b)}
     level = dict.fromkeys(archs, 0)
     for _ in archs:  # longest path in a DAG: relax |archs| times
@@ -97,26 +107,34 @@ def _levels(claim: engine.Claim, metric: str) -> dict[str, int]:
     return level
 
 
-def _margin_offsets(claim: engine.Claim, metric: str) -> dict[str, float]:
-    """Offsets in units of the margin: +1 puts an arch exactly one margin away from its partners.
+def _offsets(claim: engine.Claim, metric: str) -> dict[str, float]:
+    """Offsets in margins, in the better direction: +1 puts an arch one margin above its partners.
 
-    "No more than" pairs: A one margin worse than B. "Comparable" pairs: a greedy two-colouring
-    of the pairs' graph, one colour one margin above the other (every pair at the margin when
-    the graph is bipartite, as in C1; 4 of 6 in C5's four-way comparison).
+    "No more than" pairs: A one margin worse than B (-1). "Comparable" pairs: a two-colouring of
+    the pairs' graph with colour 1 one margin above colour 0; an arch that "beats" a partner of
+    its comparable group gets colour 1 and that partner 0, then the rest is greedy (the colour
+    most of its coloured partners lack). Every pair sits on the margin when the graph is
+    bipartite, as in C1; in C5's four-way comparison 4 of 6 pairs do, and the two "marginally
+    better" archs lead by exactly the margin.
     """
     checks = [c for c in claim.checks if c.metric == metric and c.kind != "better"]
-    higher = METRIC_BY_COLUMN[metric].higher_is_better
-    offsets: dict[str, float] = {}
     if any(c.kind == "no_worse" for c in checks):
+        offsets: dict[str, float] = {}
         for c in checks:
-            offsets[c.a] = -1.0 if higher else 1.0
+            offsets[c.a] = -1.0
             offsets.setdefault(c.b, 0.0)
         return offsets
+    inside = _comparable_archs(claim, metric)
     colour: dict[str, int] = {}
+    for c in claim.checks:
+        if c.kind == "better" and c.metric == metric and c.a in inside and c.b in inside:
+            colour[c.a], colour[c.b] = 1, 0
     for arch in dict.fromkeys(a for c in checks for a in (c.a, c.b)):
+        if arch in colour:
+            continue
         partners = [colour[p] for c in checks for p in ((c.b,) if c.a == arch else (c.a,) if c.b == arch else ())
                     if p in colour]
-        colour[arch] = int(sum(1 - p for p in partners) > sum(partners))  # the colour most partners lack
+        colour[arch] = int(sum(1 - p for p in partners) > sum(partners))
     return {arch: float(c) for arch, c in colour.items()}
 
 
@@ -155,16 +173,29 @@ def _true_means(claim: engine.Claim, spread: Spread, effect: str) -> dict[tuple,
     for metric in metrics:
         sign = 1.0 if METRIC_BY_COLUMN[metric].higher_is_better else -1.0
         levels = _levels(claim, metric)
-        offsets = _margin_offsets(claim, metric) if effect == "margin" and kinds != {"better"} else {}
+        # margin: boundary pairs on their margin; paper: "marginally better" archs half a margin ahead
+        share = {"margin": 1.0, "paper": 0.5}.get(effect, 0.0) if kinds != {"better"} else 0.0
+        offsets = _offsets(claim, metric) if share else {}
+        if effect == "paper":
+            offsets = {a: max(o, 0.0) for a, o in offsets.items()}  # the paper's statement is true: no one worse
         beats = {"paper": _delta(claim, spread, metric), "margin": LARGE_EFFECT if offsets else 0.0}.get(effect, 0.0)
-        # One absolute margin per metric: COMPARABLE_MARGIN of the reference's mean over the sizes.
-        base_over_sizes = float(np.mean([spread.base((claim.env, claim.split, s, metric)) for s in claim.sizes]))
-        margin = engine.COMPARABLE_MARGIN * abs(base_over_sizes)
+        level_mean = {(size, arch): spread.base(key) + sign * levels[arch] * beats * spread.sd[key]
+                      for size in claim.sizes for key in [(claim.env, claim.split, size, metric)] for arch in archs}
+
+        # One absolute margin per metric, as the engine computes it from the true means: of the
+        # reference B ("no more than"), or of the pair's mean ("comparable": the fixed point of
+        # margin = COMPARABLE_MARGIN x |reference + sign x share x margin / 2|).
+        margin = 0.0
+        if offsets:
+            refs = [a for a, o in offsets.items() if o == 0.0]
+            reference = float(np.mean([level_mean[(s, a)] for s in claim.sizes for a in refs]))
+            margin = engine.COMPARABLE_MARGIN * abs(reference)
+            if not any(c.kind == "no_worse" and c.metric == metric for c in claim.checks):
+                for _ in range(30):
+                    margin = engine.COMPARABLE_MARGIN * abs(reference + sign * share * margin / 2)
         for size in claim.sizes:
-            key = (claim.env, claim.split, size, metric)
             for arch in archs:
-                out[(size, arch, metric)] = (spread.base(key) + sign * levels[arch] * beats * spread.sd[key]
-                                             + offsets.get(arch, 0.0) * margin)
+                out[(size, arch, metric)] = level_mean[(size, arch)] + sign * share * offsets.get(arch, 0.0) * margin
     return out
 
 

@@ -44,15 +44,17 @@ DECISION_RULES = f"""\
   95% CI is a percentile bootstrap over seeds, shown for reading, not used to decide.
   p(holds) = the one-sided permutation p of "A beats B"; p(fails) = that of "B beats A".
 - **"A is comparable to B"** (equivalence, two one-sided tests): statistic d = the mean over
-  team sizes of mean(A) - mean(B). Margin m = {COMPARABLE_MARGIN:.0%} of |mean(B)| (B's seed scores
-  averaged over the sizes), fixed by the claim's wording before the data are seen. Each one-sided
+  team sizes of mean(A) - mean(B). Margin m = {COMPARABLE_MARGIN:.0%} of |the pair's mean| (A's and
+  B's seed scores together, averaged over the sizes; "comparable" is symmetric), fixed by the
+  claim's wording before the data are seen. Each one-sided
   test shifts A by the boundary it tests (A - m or A + m) and permutes: under a location shift the
   two are then exchangeable. p(holds) = max(p of "d < +m", p of "d > -m"); p(fails) =
   min(p of "d > +m", p of "d < -m"). (The two failing directions exclude each other: at the
   boundary d = +m, the test of "d < -m" rejects far less often than alpha unless m is small
   against the seed spread; `capcli report calibrate --effect margin` measures the total.)
 - **"A needs no more than B"** (non-inferiority): w = how much worse A is than B (mean(A) -
-  mean(B) for steps, mean(B) - mean(A) for return), same margin. p(holds) = p of "w < m";
+  mean(B) for steps, mean(B) - mean(A) for return); margin {COMPARABLE_MARGIN:.0%} of |mean(B)|, B being the
+  reference. p(holds) = p of "w < m";
   p(fails) = p of "w > m", both by the shifted permutation test.
 - **A check** holds if p(holds) <= {ALPHA}; does not hold if its Holm-corrected p(fails) <= {ALPHA}
   (below); otherwise it is inconclusive. It needs at least {MIN_SEEDS} seeds of each arch at each of its team
@@ -298,8 +300,10 @@ def run_check(claim: Claim, check: Check, lookup: SeedLookup, with_ci: bool = Tr
     if any(v is None for v in xs + ys):
         return CheckResult(check, statistic, None, INCONCLUSIVE, problems)
     margin = None
-    if check.kind != "better":
+    if check.kind == "no_worse":  # B is the reference
         margin = COMPARABLE_MARGIN * abs(float(np.mean([np.mean(y) for y in ys])))
+    elif check.kind == "comparable":  # a symmetric relation: the pair's mean is the reference
+        margin = COMPARABLE_MARGIN * abs(float(np.mean([np.mean(np.concatenate([x, y])) for x, y in zip(xs, ys)])))
     value = None
     if with_ci:
         if check.kind == "better":
