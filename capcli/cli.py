@@ -6,6 +6,7 @@ Heavy imports (torch, pandas, hydra) happen inside commands so ``capcli --help``
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -63,6 +64,29 @@ def user_errors(fn):
             _fail(str(err), err.exit_code)
 
     return wrapper
+
+
+def stops_cleanly(what: str):
+    """SIGTERM (and Ctrl-C) during the command: the work behind it cleans up as it unwinds (``KeyboardInterrupt``
+    paths), then one line, ``what`` was left, and exit 143 (130 for Ctrl-C); never a traceback."""
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            from capcli import stopping
+
+            try:
+                with stopping.raising():
+                    return fn(*args, **kwargs)
+            except KeyboardInterrupt as err:
+                code = getattr(err, "exit_code", 130)
+                how = "stopped by SIGTERM" if code == stopping.EXIT_CODE else "interrupted"
+                typer.echo(f"{how}; {what}", err=True)
+                raise typer.Exit(code) from None
+
+        return wrapper
+
+    return decorate
 
 
 def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]:
@@ -141,19 +165,24 @@ def train(
     ),
 ) -> None:
     """Train a sweep of env x architecture x seed into the result store (skips done runs, resumes partial ones)."""
-    from capcli.orchestration.sweep import train_command
+    from capcli import stopping
 
-    overrides = _store_override(list(overrides or []), store)
-    if config_dir is not None:
-        from capcli.orchestration.config import user_config_override
-
-        overrides.append(user_config_override(config_dir))
     try:
-        code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg)
+        with stopping.raising():  # SIGTERM: jobs checkpoint at their next update boundary, then exit 143
+            from capcli.orchestration.sweep import train_command
+
+            overrides = _store_override(list(overrides or []), store)
+            if config_dir is not None:
+                from capcli.orchestration.config import user_config_override
+
+                overrides.append(user_config_override(config_dir))
+            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg)
     except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
         message = str(err) if str(err) else "interrupted; run the same command again to resume"
+        if isinstance(err, stopping.Terminated) and str(err) == "stopped by SIGTERM":
+            message = "stopped by SIGTERM before training started; run the same command again to resume"
         typer.echo(message, err=True)
-        raise typer.Exit(130) from None
+        raise typer.Exit(getattr(err, "exit_code", 130)) from None
     if code:
         raise typer.Exit(code)
 
@@ -241,6 +270,8 @@ def bench_peers(
 
 
 @app.command()
+@stops_cleanly("the episode file being written was removed (finished ones are kept); run the same command "
+               "again to finish")
 @user_errors
 def evaluate(
     split: str = typer.Option(..., "--split", help="train, new-teams, new-robots or large-teams."),
@@ -304,6 +335,7 @@ def store_repair(
 
 
 @app.command()
+@stops_cleanly("no report was written (the --out folder is as it was); run the same command again")
 @user_errors
 def report(
     store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
@@ -313,21 +345,31 @@ def report(
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default STORE/<experiment>/report)."),
 ) -> None:
     """Tables, figures and a verdict on each of the paper's claims, from whatever is in the store."""
+    import shutil
+
+    from capcli import stopping
     from capcli.report import build_report
     from capcli.report.load import resolve_experiment
 
     target = out if out is not None else store / resolve_experiment(store, experiment) / "report"
     if target.exists() and not target.is_dir():
         raise UserError(f"--out {target} is a file; point --out at a folder (it is created if missing)")
-    existed = target.exists()
+    # Built beside the target and swapped in whole: an interrupted or failed report leaves the old one as it was
+    # (or none), never a mix.
+    building = target.parent / f".{target.name}.building-{os.getpid()}"
     try:
-        out_dir = build_report(store=store, experiment=experiment, out=out)
+        try:
+            build_report(store=store, experiment=experiment, out=building)
+        except Exception:
+            if stopping.received():  # an interrupt that a library turned into its own error
+                raise stopping.Terminated() from None
+            raise
+        with stopping.deferred():  # the swap is never cut in half
+            _swap_in(building, target)
     except OSError as err:
-        if not existed:  # never leave a partial report folder behind
-            import shutil
-
-            shutil.rmtree(target, ignore_errors=True)
         where = err.filename or target
+        if str(where).startswith(str(building)):
+            where = target / Path(str(where)).relative_to(building) if str(where) != str(building) else target
         import errno
 
         if out is None and err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
@@ -335,4 +377,17 @@ def report(
                             "elsewhere with --out DIR") from None
         raise UserError(f"cannot write the report to {where}: {err.strerror or err}; nothing was left there"
                         + ("" if out is None else " (choose another --out)")) from None
-    typer.echo(f"report: {out_dir / 'REPORT.md'}")
+    finally:
+        shutil.rmtree(building, ignore_errors=True)  # only ever our own temporary folder
+    typer.echo(f"report: {target / 'REPORT.md'}")
+
+
+def _swap_in(building: Path, target: Path) -> None:
+    """Replace the folder ``target`` by ``building`` (two renames in one folder; the old one is removed after)."""
+    import shutil
+
+    old = target.parent / f".{target.name}.old-{os.getpid()}"
+    if target.exists():
+        os.rename(target, old)
+    os.rename(building, target)
+    shutil.rmtree(old, ignore_errors=True)

@@ -7,6 +7,7 @@ Read-only stores use a read-only bind mount when root (else permissions); full d
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -481,3 +482,355 @@ def test_ctrl_c_prints_one_line_then_resume_logs_each_step_once(tmp_path):
     assert outcome["status"] == "done"
     logged = _tensorboard_steps(run.train_dir)
     assert len(logged) == len(set(logged)) == 8192 // 256
+
+
+# --- preemption: SIGTERM is what clusters send (issue 18) ------------------------------------
+
+
+def _flat(text: str) -> str:
+    """Table output without its borders and wrapping."""
+    return "".join(ch for ch in text if not ch.isspace() and ch not in "│┃")
+
+
+def _logged_updates(run: RunDir) -> int:
+    try:
+        return max(len(run.progress_csv.read_text().splitlines()) - 1, 0)
+    except OSError:
+        return 0
+
+
+def _wait_for(predicate, proc: subprocess.Popen, timeout: float = 90.0, what: str = "") -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if predicate():
+            return
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the process ended (rc {proc.returncode}) before {what}: {out}{err}")
+        time.sleep(0.02)
+    proc.kill()
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def _popen(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "capcli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _sigterm_lines(err: str) -> list[str]:
+    assert "Traceback" not in err and "Exception in thread" not in err, err
+    return [line for line in err.splitlines() if "SIGTERM" in line]
+
+
+def _same_weights(a: Path, b: Path) -> None:
+    import torch
+
+    want, got = torch.load(a, weights_only=True), torch.load(b, weights_only=True)
+    for key in ("actor", "critic", "target_critic"):
+        assert want[key].keys() == got[key].keys()
+        assert all(torch.equal(want[key][k], got[key][k]) for k in want[key]), key
+    assert torch.equal(want["obs"], got["obs"]) and want["counters"] == got["counters"]
+
+
+SIGTERM_BUDGET = ["experiment=smoke", "algo.total_steps=4096", f"algo.checkpoint_every={10**9}"]
+
+
+def test_sigterm_checkpoints_at_the_next_update_then_resumes_bit_for_bit(tmp_path):
+    """No periodic checkpoint in the budget: the only one the resume can start from is the SIGTERM one."""
+    root, twin = tmp_path / "store", tmp_path / "twin"
+    proc = _popen("train", *SIGTERM_BUDGET, f"store.root={root}")
+    run = RunDir.of(root, "smoke", "hsn", "ca_cc_gnn", 0)
+    _wait_for(lambda: _logged_updates(run) >= 2, proc, what="two logged updates")
+    logged_at_signal = _logged_updates(run)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    record = run.read_run_json()
+    steps = record["steps"]
+    assert record["status"] == "interrupted" and run.status == "interrupted"
+    assert logged_at_signal * 256 <= steps <= (logged_at_signal + 2) * 256 < 4096  # the next boundary, not the end
+    assert _sigterm_lines(err) == [f"stopped by SIGTERM: {run.name} at step {steps:,} (status interrupted); run the "
+                                   "same command again to resume"]
+    import torch
+
+    ckpt = torch.load(run.latest_checkpoint, weights_only=True)
+    assert ckpt["counters"]["steps"] == ckpt["identity"]["steps"] == steps
+    assert not run.final_checkpoint.exists()
+    listing = cli("runs", "--store", str(root))
+    assert "interrupted" in listing.output and f"resumesfromitscheckpoint(step{steps:,})" in _flat(listing.output)
+    assert train_run(compose([*SIGTERM_BUDGET, f"store.root={root}"]))["status"] == "done"
+    assert run.read_run_json()["resumed"] is True
+    assert train_run(compose([*SIGTERM_BUDGET, f"store.root={twin}"]))["status"] == "done"
+    _same_weights(RunDir.of(twin, "smoke", "hsn", "ca_cc_gnn", 0).final_checkpoint, run.final_checkpoint)
+    logged = _tensorboard_steps(run.train_dir)
+    assert len(logged) == len(set(logged)) == 4096 // 256
+
+
+def test_runs_never_claims_a_checkpoint_that_does_not_exist(tmp_path):
+    root = tmp_path / "store"
+    run = RunDir.of(root, "smoke", "hsn", "ca_cc_gnn", 0)
+    run.path.mkdir(parents=True)
+    run.write_status("running", steps=0)  # a trainer killed before its first checkpoint
+    listing = cli("runs", "--store", str(root))
+    assert listing.exit_code == 0 and "interrupted" in listing.output
+    assert "resumes" not in listing.output and "nocheckpointyet" in _flat(listing.output)
+
+
+def test_every_preset_checkpoints_well_within_its_budget():
+    from capcli.orchestration.config import group_options
+    from capcli.ppo.train import CHECKPOINT_MAX_INTERVAL_S
+
+    assert CHECKPOINT_MAX_INTERVAL_S <= 300  # whatever checkpoint_every says, SIGKILL loses at most 5 minutes
+    for name in group_options("experiment"):
+        algo = compose([f"experiment={name}"]).algo
+        assert algo.checkpoint_every * 5 <= algo.total_steps or name == "smoke", (name, algo.checkpoint_every)
+    default = compose(["experiment=default"]).algo
+    assert default.checkpoint_every <= default.total_steps // 10
+
+
+def test_when_checkpoints_are_written_changes_nothing(tmp_path, monkeypatch):
+    """checkpoint_every is incidental: a done run is not refused for it, and any checkpoint cadence (even one
+    written at every update by the wall-clock bound) trains the same weights."""
+    ppo_train = sys.modules["capcli.ppo.train"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert train_in_process(a)["status"] == "done"
+    monkeypatch.setattr(ppo_train, "CHECKPOINT_MAX_INTERVAL_S", 0.0)
+    assert train_in_process(b, f"algo.checkpoint_every={10**9}")["status"] == "done"
+    _same_weights(the_run(a).final_checkpoint, the_run(b).final_checkpoint)
+    again = train_in_process(a, "algo.checkpoint_every=256")
+    assert again["status"] == "skipped", again
+
+
+def test_sigterm_during_evaluate_leaves_no_partial_file(store):
+    run = the_run(store)
+    path = run.eval_path(SPLIT)
+    before = path.read_bytes()
+    proc = _popen("evaluate", "--store", str(store), "--split", SPLIT, "--teams", "60", "--episodes", "10",
+                  "--scene", "all", "--force")
+    _wait_for(lambda: any(run.eval_dir.glob(f".{SPLIT}.mcap.*.tmp")), proc, what="the temporary episode file")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert _sigterm_lines(err) == ["stopped by SIGTERM; the episode file being written was removed (finished ones "
+                                   "are kept); run the same command again to finish"]
+    assert not list(run.eval_dir.glob("*.tmp"))
+    assert path.read_bytes() == before
+
+
+def test_sigterm_during_report_leaves_the_old_report_whole(store, tmp_path):
+    out = tmp_path / "report"
+    assert cli("report", "--store", str(store), "--out", str(out)).exit_code == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    proc = _popen("report", "--store", str(store), "--out", str(out))
+    building = lambda: [p for p in tmp_path.glob(".report.building-*") if any(p.iterdir())]  # noqa: E731
+    _wait_for(lambda: bool(building()), proc, what="the report's first file")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert _sigterm_lines(err) == ["stopped by SIGTERM; no report was written (the --out folder is as it was); run "
+                                   "the same command again"]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report", "store"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.slow
+def test_sigterm_to_a_joblib_sweep_stops_its_workers_with_checkpoints(tmp_path):
+    root = tmp_path / "store"
+    sweep = ["-m", "experiment=smoke", "seed=0,1", "algo.total_steps=16384", f"algo.checkpoint_every={10**9}",
+             "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"store.root={root}"]
+    proc = _popen("train", *sweep)
+    runs = [RunDir.of(root, "smoke", "hsn", "ca_cc_gnn", seed) for seed in (0, 1)]
+    _wait_for(lambda: all(_logged_updates(r) >= 1 for r in runs), proc, timeout=180, what="both runs training")
+    workers = [r.read_run_json()["pid"] for r in runs]
+    assert proc.pid not in workers
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    (line,) = _sigterm_lines(err)
+    assert line.startswith("stopped by SIGTERM: 2 run(s) left interrupted (")
+    deadline = time.time() + 30
+    while any(_alive(pid) for pid in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in workers), "a loky worker outlived its sweep"
+    for run in runs:
+        record = run.read_run_json()
+        assert record["status"] == "interrupted" and 0 < record["steps"] < 16384, record
+        assert f"{run.name} at step {record['steps']:,}" in line
+        assert run.latest_checkpoint.is_file() and not run.is_locked()
+    again = subprocess.run([sys.executable, "-m", "capcli", "train", *sweep], capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert all(r.status == "done" and r.read_run_json()["resumed"] for r in runs)
+
+
+# --- identity: what a file says it is must match where it is (issue 18) ----------------------
+
+
+def _copy_run(run: RunDir, root: Path, experiment: str, env: str, arch: str, seed: int) -> RunDir:
+    other = RunDir.of(root, experiment, env, arch, seed)
+    shutil.copytree(run.path, other.path)
+    (other.path / ".lock").unlink(missing_ok=True)
+    return other
+
+
+def _put_checkpoint(source: Path, target: Path) -> None:
+    """Copy a checkpoint and its sidecar, as a user would."""
+    from capcli.store.checksum import sidecar
+
+    shutil.copy2(source, target)
+    shutil.copy2(sidecar(source), sidecar(target))
+
+
+def test_a_checkpoint_carries_its_runs_identity(store):
+    import torch
+
+    from capcli.store.identity import config_digest
+
+    run = the_run(store)
+    ckpt = torch.load(run.final_checkpoint, weights_only=True)
+    assert ckpt["identity"] == {"experiment": "smoke", "env": "hsn", "arch": "ca_cc_gnn", "seed": 0, "steps": 1024,
+                                "config_sha256": config_digest(run.config())}
+    assert all(isinstance(v, (str, int)) for v in ckpt["identity"].values())
+
+
+def test_evaluate_refuses_a_run_folder_copied_under_another_arch(store):
+    """The whole CA+CC(GNN) folder copied to ca_mlp/: never evaluated and labelled CA(MLP)."""
+    fake = _copy_run(the_run(store), store, "smoke", "hsn", "ca_mlp", 0)
+    fake.eval_path(SPLIT).unlink()
+    result = evaluate(store, "--arch", "ca_mlp")
+    assert result.exit_code == 1, result.output
+    flat = _flat(result.output)
+    assert "smoke/hsn/ca_cc_gnn/seed_0" in flat and "smoke/hsn/ca_mlp/seed_0" in flat and "differinarch" in flat
+    assert "written" not in result.output
+    no_traceback(result)
+    assert not fake.eval_path(SPLIT).exists()
+
+
+def test_evaluate_refuses_another_runs_checkpoint_with_its_sidecar(store, tmp_path):
+    """A 2048-step seed-5 checkpoint (and its sidecar) copied over a 1024-step seed-0 one."""
+    other_root = tmp_path / "other"
+    assert train_in_process(other_root, "seed=5", "algo.total_steps=2048")["status"] == "done"
+    other = the_run(other_root)
+    run = the_run(store)
+    before = run.eval_path(SPLIT).read_bytes()
+    _put_checkpoint(other.final_checkpoint, run.final_checkpoint)
+    result = evaluate(store, "--force")
+    assert result.exit_code == 1, result.output
+    flat = _flat(result.output)
+    assert "smoke/hsn/ca_cc_gnn/seed_5(2,048steps" in flat and "smoke/hsn/ca_cc_gnn/seed_0(1,024steps" in flat
+    assert "differinseed,steps,config_sha256" in flat
+    no_traceback(result)
+    assert run.eval_path(SPLIT).read_bytes() == before
+
+
+def test_resume_refuses_another_runs_checkpoint(store, tmp_path):
+    other_root = tmp_path / "other"
+    assert train_in_process(other_root, "seed=5", "algo.total_steps=512")["status"] == "done"
+    run = the_run(store)
+    run.final_checkpoint.unlink()
+    run.write_status("running", steps=512)  # a run interrupted at its first checkpoint
+    _put_checkpoint(the_run(other_root).latest_checkpoint, run.latest_checkpoint)
+    copied = run.latest_checkpoint.read_bytes()
+    outcome = train_in_process(store)
+    assert outcome["status"] == "failed"
+    assert "seed_5" in outcome["error"] and "seed_0" in outcome["error"] and "differ in seed" in outcome["error"]
+    assert run.latest_checkpoint.read_bytes() == copied and not run.final_checkpoint.exists()
+
+
+def test_a_missing_sidecar_is_a_refusal_not_a_weaker_check(store):
+    from capcli.store.checksum import sidecar
+
+    run = the_run(store)
+    sidecar(run.final_checkpoint).unlink()
+    result = evaluate(store, "--force")
+    assert result.exit_code == 1 and "written" not in result.output
+    assert "nochecksumfilefinal.pt.sha256" in _flat(result.output)
+    no_traceback(result)
+    assert run.status == "corrupt" and "corrupt" in cli("runs", "--store", str(store)).output
+    sidecar(run.latest_checkpoint).unlink()
+    run.write_status("running", steps=512)
+    run.final_checkpoint.unlink()
+    outcome = train_in_process(store)
+    assert outcome["status"] == "failed" and "no checksum file latest.pt.sha256" in outcome["error"]
+
+
+def test_an_episode_file_carries_its_run_and_checkpoint(store):
+    from capcli.store.episodes import read_metadata
+    from capcli.store.identity import config_digest, episode_file_problem, file_sha256
+
+    run = the_run(store)
+    meta = read_metadata(run.eval_path(SPLIT))
+    assert {k: meta[k] for k in ("experiment", "env", "arch", "seed")} == {
+        "experiment": "smoke", "env": "hsn", "arch": "ca_cc_gnn", "seed": 0}
+    assert meta["checkpoint_sha256"] == file_sha256(run.final_checkpoint)
+    assert meta["checkpoint_steps"] == 1024 and meta["config_sha256"] == config_digest(run.config())
+    assert episode_file_problem(run.path, meta) is None
+
+
+def test_an_episode_file_in_another_runs_folder_is_flagged(store):
+    from capcli.store.episodes import read_metadata
+    from capcli.store.identity import episode_file_problem
+
+    run = the_run(store)
+    other = _copy_run(run, store, "smoke", "hsn", "ca_cc_gnn", 1)
+    meta = read_metadata(other.eval_path(SPLIT))
+    problem = episode_file_problem(other.path, meta)
+    assert problem is not None and "seed_0" in problem and "smoke/hsn/ca_cc_gnn/seed_1" in problem
+    assert "differ in seed" in problem
+    elsewhere = _copy_run(run, store, "smoke", "hsn", "ca_mlp", 0)
+    assert "differ in arch" in episode_file_problem(elsewhere.path, read_metadata(elsewhere.eval_path(SPLIT)))
+    old_style = {k: v for k, v in meta.items() if k not in ("checkpoint_sha256", "checkpoint_steps", "config_sha256")}
+    assert "no checkpoint digest" in episode_file_problem(run.path, old_style)
+
+
+def test_old_episodes_never_pass_as_a_retrained_models(store, tmp_path):
+    """train --force with another learning rate; the old episode file put back (as a symlinked eval/ kept it):
+    flagged for the report, and evaluate re-evaluates it instead of keeping it."""
+    from capcli.store.episodes import read_metadata
+    from capcli.store.identity import episode_file_problem, file_sha256
+
+    run = the_run(store)
+    saved = tmp_path / "old.mcap"
+    shutil.copy2(run.eval_path(SPLIT), saved)
+    assert train_in_process(store, "force=true", "algo.learning_rate=0.002")["status"] == "done"
+    assert not run.eval_path(SPLIT).exists()
+    run.eval_dir.mkdir(exist_ok=True)
+    shutil.copy2(saved, run.eval_path(SPLIT))
+    problem = episode_file_problem(run.path, read_metadata(run.eval_path(SPLIT)))
+    assert problem is not None and "retrained" in problem
+    result = evaluate(store)
+    assert result.exit_code == 0, result.output
+    assert f"re-evaluate {run.name}" in result.output and "keep" not in result.output
+    meta = read_metadata(run.eval_path(SPLIT))
+    assert meta["checkpoint_sha256"] == file_sha256(run.final_checkpoint)
+    assert meta["config"]["algo"]["learning_rate"] == 0.002
+    assert episode_file_problem(run.path, meta) is None
+    kept = evaluate(store)
+    assert "keep" in kept.output and f"re-evaluate {run.name}" not in kept.output
+
+
+def test_config_digest_ignores_only_what_cannot_change_a_result():
+    from capcli.store.identity import config_digest
+
+    base = compose(["experiment=smoke"])
+    config = json.loads(json.dumps(dataclasses.asdict(base)))
+    same = json.loads(json.dumps(config))
+    same.update(device="cuda", torch_threads=4, force=True, store={"root": "/elsewhere"})
+    same["algo"]["checkpoint_every"] = 7
+    same["experiment"]["description"] = "renamed"
+    same["env"]["paper_total_steps"] = float(same["env"]["paper_total_steps"])  # YAML may spell it 2.0e7
+    assert config_digest(same) == config_digest(config)
+    for path, value in (("algo.learning_rate", 0.002), ("seed", 1), ("env.variant", "reference"),
+                        ("experiment.name", "other"), ("experiment.revision", "abc")):
+        changed = json.loads(json.dumps(config))
+        *groups, key = path.split(".")
+        (changed[groups[0]] if groups else changed)[key] = value
+        assert config_digest(changed) != config_digest(config), path

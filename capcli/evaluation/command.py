@@ -19,9 +19,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from capcli import study
+from capcli import stopping, study
 from capcli.console import fmt, print_table, progress_bar, stderr_console
 from capcli.errors import UserError
+from capcli.store.identity import config_digest
 
 SCENES = ("first", "all", "none")
 
@@ -109,20 +110,21 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
     from capcli.envs.teams import NEW_ROBOT_RANGES
     from capcli.envs.world import world_geometry
     from capcli.evaluation.rollout import rollout, summarise
-    from capcli.policies import load_actor
-    from capcli.store.checksum import verify_checkpoint
+    from capcli.policies.acting import actor_from_checkpoint
     from capcli.store.episodes import EpisodeWriter
 
     start = time.perf_counter()
     device = torch.device(options.device)
     cfg = run.config()
     env_cfg = cfg["env"]
-    verify_checkpoint(run.final_checkpoint)  # a flipped bit must not become a result
-    actor, _ = load_actor(run.final_checkpoint, device)
+    ckpt, digest, identity = _checked_checkpoint(run, cfg, device)
+    actor = actor_from_checkpoint(ckpt, device)
     world = world_geometry(run.env)
     n_episodes = len(sizes) * options.teams * options.episodes
-    metadata = {
+    metadata = {  # capcli/store/identity.py lists these keys for the readers
         "experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": str(run.seed),
+        "checkpoint_sha256": digest, "checkpoint_steps": str(identity["steps"]),
+        "config_sha256": config_digest(cfg),
         "split": options.split, "split_seed": str(options.split_seed), "sizes": sizes,
         "episodes_per_team": str(options.episodes), "num_episodes": str(n_episodes),
         "stochastic": options.stochastic, "per_step": options.steps, "config": cfg, "world": world,
@@ -154,6 +156,41 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
             on_size(size, float(np.mean(size_returns)))
     return Outcome(run.name, "written", len(returns), float(np.mean(returns)), str(path),
                    seconds=time.perf_counter() - start, sizes=sizes)
+
+
+def _checked_checkpoint(run: Any, cfg: Any, device: torch.device) -> tuple[dict, str, dict]:
+    """The run's final checkpoint (loaded from the very bytes that matched its sidecar), its sha256 and its
+    identity; ``UserError`` when it is corrupt, has no sidecar, or is another run's."""
+    import io
+
+    from capcli.store.checksum import read_verified
+    from capcli.store.identity import checkpoint_identity, checkpoint_mismatch, folder_identity
+
+    data, digest = read_verified(run.final_checkpoint)  # a flipped bit or a missing sidecar must not become a result
+    ckpt = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
+    try:
+        identity = checkpoint_identity(ckpt)
+    except ValueError as err:
+        raise UserError(f"checkpoint {run.final_checkpoint}: {err}; retrain the run with `capcli train --force`"
+                        ) from None
+    steps = run.read_run_json().get("steps")
+    expected = folder_identity(run, cfg, steps if isinstance(steps, int) and not isinstance(steps, bool) else None)
+    if problem := checkpoint_mismatch(run.final_checkpoint, identity, expected):
+        raise UserError(problem)
+    return ckpt, digest, identity
+
+
+def _stale(run: Any, path: Path) -> str | None:
+    """Why the episode file ``path`` of ``run`` is not this run's current model's (None: it is, or it cannot
+    be read, which ``_kept`` reports)."""
+    from capcli.store.episodes import read_metadata
+    from capcli.store.identity import episode_file_problem
+
+    try:
+        metadata = read_metadata(path)
+    except UserError:
+        return None
+    return episode_file_problem(run.path, metadata)
 
 
 def _skip_reason(run: Any, options: EvalOptions) -> str | None:
@@ -210,7 +247,11 @@ def evaluate_store(options: EvalOptions) -> int:
             say(f"skip {run.name}: {reason}")
             outcomes.append(Outcome(run.name, "skipped", note=reason))
         elif run.eval_path(options.split).exists() and not options.force:
-            outcomes.append(_kept(run.name, run.eval_path(options.split), say))
+            if stale := _stale(run, run.eval_path(options.split)):
+                say(f"re-evaluate {run.name}: {run.eval_path(options.split)}: {stale}")
+                todo.append(run)
+            else:
+                outcomes.append(_kept(run.name, run.eval_path(options.split), say))
         else:
             todo.append(run)
     if (
@@ -244,6 +285,8 @@ def evaluate_store(options: EvalOptions) -> int:
                     say(f"FAILED {run.name}: {note}")
                     outcome = Outcome(run.name, "failed", note=note)
                 except Exception as err:  # one broken run must not stop the others
+                    if stopping.received():  # an interrupt that a library turned into its own error
+                        raise stopping.Terminated() from None
                     say(f"FAILED {run.name}: {type(err).__name__}: {err}")
                     outcome = Outcome(run.name, "failed", note=f"{type(err).__name__}: {err}")
                 outcomes.append(outcome)
@@ -261,8 +304,9 @@ def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: di
 
     try:
         with run.eval_lock(options.split):
-            if run.eval_path(options.split).exists() and not options.force:  # written while we waited
-                return _kept(run.name, run.eval_path(options.split), say)
+            path = run.eval_path(options.split)
+            if path.exists() and not options.force and not _stale(run, path):  # written while we waited
+                return _kept(run.name, path, say)
             return evaluate_run(run, options, sizes, teams, on_size)
     except RunLockedError as err:
         say(f"skip {run.name}: {err}")

@@ -49,6 +49,8 @@ class TrainProgress:
                 f"{stats.get('sps', 0):,.0f} steps/s, return {ret_text}", highlight=False, markup=False)
 
     def finish(self, outcome: dict[str, Any]) -> dict[str, Any]:
+        if outcome.get("status") in ("interrupted", "not started"):
+            return outcome  # stopped by SIGTERM: capcli train's closing line says where each run was left
         if self._progress is None or outcome.get("status") != "done":
             detail = f" ({outcome['error']})" if outcome.get("error") else ""
             self.console.print(f"[train] {self.name}: {outcome.get('status')}{detail}", highlight=False, markup=False)

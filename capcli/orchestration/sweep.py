@@ -22,16 +22,20 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from capcli import stopping
 from capcli.errors import UserError
 from capcli.orchestration.config import checked_train_config, compose, conf_dir, describe_config_error
 from capcli.orchestration.progress import TrainProgress
 from capcli.orchestration.schema import TrainConfig
 from capcli.provenance import versions
 from capcli.store.atomic import atomic_write_json
+from capcli.store.identity import INCIDENTAL_KEYS, INCIDENTAL_PATHS
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, write_config
 
-# Keys that may differ between two invocations of the same run without changing its result.
-_INCIDENTAL_KEYS = ("force", "store", "device", "torch_threads")
+# Keys that may differ between two invocations of the same run without changing its result: top-level ones,
+# and when checkpoints are written (a resume is exact from any update boundary).
+_INCIDENTAL_KEYS = INCIDENTAL_KEYS
+_INCIDENTAL_PATHS = INCIDENTAL_PATHS
 
 
 def run_dir_for(cfg: TrainConfig) -> RunDir:
@@ -41,7 +45,7 @@ def run_dir_for(cfg: TrainConfig) -> RunDir:
 def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
     diffs = []
     for key in sorted(set(old) | set(new)):
-        if not prefix and key in _INCIDENTAL_KEYS:
+        if (not prefix and key in _INCIDENTAL_KEYS) or f"{prefix}{key}" in _INCIDENTAL_PATHS:
             continue
         a, b = old.get(key), new.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
@@ -61,15 +65,22 @@ def _clear_run(run: RunDir) -> None:
 
 
 class TrainInterrupted(KeyboardInterrupt):
-    """Ctrl-C during training: the run is left resumable at its last checkpoint (``steps``)."""
+    """Ctrl-C (or a second SIGTERM) during training: the run is left resumable at its last checkpoint
+    (``steps``); ``exit_code`` 130 for Ctrl-C, ``stopping.EXIT_CODE`` for SIGTERM."""
 
-    def __init__(self, steps: int):
-        super().__init__(f"interrupted at step {steps}; run the same command again to resume")
+    def __init__(self, steps: int, exit_code: int = 130):
+        super().__init__(f"{stopping.how(exit_code - 128)} at step {steps}; run the same command again to resume")
         self.steps = steps
+        self.exit_code = exit_code
 
 
-def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None) -> dict[str, Any]:
-    """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure."""
+def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None,
+              should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure.
+
+    ``should_stop`` (``stopping.requested``): asked at every update boundary; when it says yes the run
+    writes latest.pt there and is recorded ``interrupted`` with its steps (outcome status ``interrupted``,
+    ``error`` saying how and where)."""
     run = run_dir_for(cfg)
     outcome: dict[str, Any] = {"run": run.name, "path": str(run.path), "status": "failed", "steps": 0,
                                "return": float("nan"), "wall_s": 0.0, "error": ""}
@@ -105,7 +116,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                                error="already done", **{"return": record.get("return", float("nan"))})
                 return outcome
             resumed = run.latest_checkpoint.exists()
-            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint)):
+            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint, run, new_config)):
                 run.write_status("failed", error=problem)
                 outcome["error"] = problem
                 return outcome
@@ -115,11 +126,11 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             try:
                 from capcli import ppo
 
-                result = ppo.train(cfg, run, on_progress=on_progress)
-            except KeyboardInterrupt:
+                result = ppo.train(cfg, run, on_progress=on_progress, should_stop=should_stop)
+            except KeyboardInterrupt as err:
                 steps = _checkpointed_steps(run)
                 run.write_status("interrupted", steps=steps, wall_s=time.time() - started)
-                raise TrainInterrupted(steps) from None
+                raise TrainInterrupted(steps, getattr(err, "exit_code", 130)) from None
             except Exception as err:  # the run's own failure: record it, let the sweep go on
                 tail = traceback.format_exc(limit=8)
                 message = f"{type(err).__name__}: {err}"
@@ -127,6 +138,14 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 outcome["error"] = message
                 return outcome
             wall = time.time() - started
+            if result.stopped:
+                steps = result.steps if run.latest_checkpoint.exists() else 0
+                note = (f"{stopping.how()} at step {steps:,} (checkpoint written)" if steps else
+                        f"{stopping.how()} before its first update (no checkpoint)")
+                run.write_status("interrupted", steps=steps, updates=result.updates if steps else 0, wall_s=wall,
+                                 error=note)
+                outcome.update(status="interrupted", steps=steps, wall_s=wall, error=note)
+                return outcome
             run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
                              finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **{"return": result.ep_return_mean})
             outcome.update(status="done", steps=result.steps, wall_s=wall, **{"return": result.ep_return_mean})
@@ -147,47 +166,73 @@ def _checkpointed_steps(run: RunDir) -> int:
     return steps if run.latest_checkpoint.exists() else 0
 
 
-def _unreadable_checkpoint(path: Path) -> str:
-    """'' if ``path`` matches its checksum and loads as a state dict, else why not (the run is failed, never
-    silently retrained)."""
+def _unreadable_checkpoint(path: Path, run: RunDir, config: dict[str, Any]) -> str:
+    """'' if ``path`` matches its checksum, loads as a state dict and is this run's (its identity names the run
+    folder and ``config``), else why not (the run is failed, never silently retrained or resumed from another
+    run's weights)."""
+    import io
+
     import torch
 
-    from capcli.store.checksum import checkpoint_problem
+    from capcli.store.checksum import CorruptCheckpointError, read_verified
+    from capcli.store.identity import checkpoint_identity, checkpoint_mismatch, folder_identity
 
-    if problem := checkpoint_problem(path):
-        return problem
     try:
-        torch.load(path, weights_only=True, map_location="cpu")
+        data, _ = read_verified(path)
+    except CorruptCheckpointError as err:
+        return str(err)
+    try:
+        ckpt = torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
+        identity = checkpoint_identity(ckpt)
     except Exception as err:
         return (f"checkpoint {path} cannot be read ({type(err).__name__}: {str(err)[:120]}); delete it to "
                 "restart the run from scratch, or retrain with --force")
-    return ""
+    return checkpoint_mismatch(path, identity, folder_identity(run, config)) or ""
+
+
+def _launcher_target() -> str:
+    try:
+        return str(HydraConfig.get().launcher._target_)
+    except Exception:
+        return ""
 
 
 def _launcher_is_in_process() -> bool:
-    try:
-        return "BasicLauncher" in str(HydraConfig.get().launcher._target_)
-    except Exception:
-        return False
+    return "BasicLauncher" in _launcher_target()
 
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 def train_job(cfg: DictConfig) -> dict[str, Any]:
-    """Hydra's task: one combination of the sweep. Never raises for a run's own failure or a full disk."""
+    """Hydra's task: one combination of the sweep. Never raises for a run's own failure or a full disk.
+
+    SIGTERM (to this process, or to the sweep's parent, which writes the sweep's stop file) stops the run at
+    its next update boundary with a checkpoint (``stopping``); a job that starts after it trains nothing. A
+    joblib worker also stops when the ``capcli train`` that started it is gone."""
     result_path = Path(HydraConfig.get().runtime.output_dir) / "result.json"
+    stop_file = Path(str(HydraConfig.get().sweep.dir)) / stopping.STOP_FILE
+    in_worker = "JoblibLauncher" in _launcher_target()
+    with stopping.deferred(watch=stop_file, parent=os.getppid() if in_worker else None, keep=in_worker):
+        return _train_job(cfg, result_path)
+
+
+def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
     try:
         train_cfg = checked_train_config(cfg)  # before any file or lock of the run exists
     except UserError as err:
         return _record_result(result_path, {"run": "?", "status": "failed", "steps": 0, "return": float("nan"),
                                             "wall_s": 0.0, "error": str(err)})
+    run = run_dir_for(train_cfg)
+    if stopping.requested():
+        return _record_result(result_path, {"run": run.name, "path": str(run.path), "status": "not started",
+                                            "steps": 0, "return": float("nan"), "wall_s": 0.0,
+                                            "error": f"{stopping.how()} before it started"})
     if train_cfg.torch_threads > 0:
         import torch
 
         torch.set_num_threads(train_cfg.torch_threads)
-    run = run_dir_for(train_cfg)
     progress = TrainProgress(run.name, rich=_launcher_is_in_process())
     with progress:
-        outcome = progress.finish(train_run(train_cfg, on_progress=progress.update))
+        outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested))
     return _record_result(result_path, outcome)
 
 
@@ -275,14 +320,44 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     if multirun:
         argv.insert(0, "--multirun")
     _IN_PROCESS_RESULTS.clear()
-    code = _call_hydra(argv)
+    # SIGTERM from here on: the jobs stop at their next update boundary with a checkpoint (the stop file
+    # reaches those in other processes), and this process waits for them instead of dying under them.
+    with stopping.deferred(write=hydra_dir / stopping.STOP_FILE):
+        code = _call_hydra(argv)
     outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))] + _IN_PROCESS_RESULTS
+    missing = len(jobs) - len(outcomes)
+    if any(o.get("status") in ("interrupted", "not started") for o in outcomes) or (
+            stopping.received() and (missing or not outcomes)):
+        raise stopping.Terminated(_stopped_line(outcomes, missing), stopping.exit_code())
     if code and not outcomes:
         raise UserError("Hydra could not launch the jobs (its message is above); no run was started")
-    missing = len(jobs) - len(outcomes)
     print_sweep_table(outcomes, missing=missing)
     failed = [o for o in outcomes if o.get("status") in ("failed", "locked")]
     return 1 if failed or missing or code else 0
+
+
+def _stopped_line(outcomes: list[dict[str, Any]], missing: int) -> str:
+    """The one line ``capcli train`` ends with after SIGTERM or Ctrl-C: what each run was left at."""
+    def at(o: dict[str, Any]) -> str:
+        steps = int(o.get("steps") or 0)
+        return f"{o.get('run')} at step {steps:,}" if steps else f"{o.get('run')} before its first checkpoint"
+
+    interrupted = [at(o) for o in outcomes if o.get("status") == "interrupted"]
+    how = stopping.how() if stopping.received() else "stopped by SIGTERM"  # a job got it, not this process
+    if len(interrupted) == 1 and len(outcomes) == 1 and not missing and how == "interrupted":
+        return f"interrupted at step {int(outcomes[0].get('steps') or 0)}; run the same command again to resume"
+    parts = []
+    if len(interrupted) == 1 and len(outcomes) == 1:
+        parts.append(f"{interrupted[0]} (status interrupted)")
+    elif interrupted:
+        shown = ", ".join(interrupted[:4]) + (f" and {len(interrupted) - 4} more" if len(interrupted) > 4 else "")
+        parts.append(f"{len(interrupted)} run(s) left interrupted ({shown})")
+    for status in ("not started", "done", "skipped", "failed", "locked"):
+        if count := sum(o.get("status") == status for o in outcomes):
+            parts.append(f"{count} {status}")
+    if missing:
+        parts.append(f"{missing} without a result")
+    return f"{how}: {'; '.join(parts) or 'no run started'}; run the same command again to resume"
 
 
 def _read_json(path: Path) -> dict[str, Any]:

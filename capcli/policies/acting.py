@@ -21,11 +21,16 @@ def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = Non
 def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
     """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta."""
     ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
+    return actor_from_checkpoint(ckpt, device), ckpt["meta"]
+
+
+def actor_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> nn.Module:
+    """The trained actor of a loaded checkpoint (eval mode, on ``device``)."""
     meta = ckpt["meta"]
     actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"],
                        meta.get("aggregation", "paper")).to(device)
     actor.load_state_dict(ckpt["actor"])
-    return actor.eval(), meta
+    return actor.eval()
 
 
 @torch.no_grad()

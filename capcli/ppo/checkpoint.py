@@ -1,5 +1,9 @@
 """Checkpoints of a training run: save (atomically), restore into freshly built parts, and every
 RNG state as plain tensors/lists. Everything here round-trips through ``torch.load(weights_only=True)``.
+
+Every checkpoint carries ``"identity"`` (``capcli.store.identity``): the run's experiment, env, arch,
+seed, steps and config digest as plain str/int values, so a checkpoint copied into another run's
+folder is refused by evaluate and resume instead of being credited to that folder.
 """
 
 from __future__ import annotations
@@ -15,7 +19,8 @@ import torch
 from capcli.orchestration.schema import TrainConfig
 from capcli.ppo.parts import Parts
 from capcli.ppo.rollout import EpisodeStats
-from capcli.store.checksum import verify_checkpoint, write_checked
+from capcli.store.checksum import read_verified, write_checked
+from capcli.store.identity import identity_of
 
 
 def config_dict(cfg: TrainConfig) -> dict:
@@ -31,9 +36,11 @@ def checkpoint(
             "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "aggregation": cfg.arch.aggregation,
             "team_size": cfg.env.team_size, "steps": steps,
             "comm_radius": cfg.env.comm_radius, "seed": cfg.seed}
+    config = config_dict(cfg)
     return {
         "meta": meta,
-        "config": config_dict(cfg),
+        "identity": identity_of(config, steps),
+        "config": config,
         "actor": parts.actor.state_dict(),
         "critic": parts.critic.state_dict(),
         "target_critic": parts.target_critic.state_dict(),
@@ -85,8 +92,10 @@ def save(state: dict, path: Path) -> None:
 
 def load(path: Path, device: torch.device) -> dict:
     """A checkpoint, after checking it against its checksum (``CorruptCheckpointError`` names the file)."""
-    verify_checkpoint(path)
-    return torch.load(path, map_location=device, weights_only=True)
+    import io
+
+    data, _ = read_verified(path)
+    return torch.load(io.BytesIO(data), map_location=device, weights_only=True)
 
 
 def rng_state(generator: torch.Generator) -> dict[str, Any]:

@@ -54,6 +54,11 @@ def check_finite(parts: Parts, losses: dict[str, float], steps: int) -> None:
         )
 
 
+CHECKPOINT_MAX_INTERVAL_S = 300.0
+"""latest.pt is also written at the first update boundary this many seconds after the last one, whatever
+``algo.checkpoint_every`` says: a SIGKILL (or a lost node) costs at most about five minutes of training."""
+
+
 @dataclass
 class TrainResult:
     steps: int
@@ -62,6 +67,8 @@ class TrainResult:
     """Mean team return of the episodes finished in the last rollout that finished any."""
     wall_s: float
     resumed: bool
+    stopped: bool = False
+    """``should_stop`` asked to stop: latest.pt holds ``steps``, and there is no final checkpoint."""
 
 
 @torch.no_grad()
@@ -143,12 +150,16 @@ def update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> dict[str, float]:
     return out
 
 
-def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | None = None) -> TrainResult:
+def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | None = None,
+          should_stop: Callable[[], bool] | None = None) -> TrainResult:
     """Train (or resume from ``run.latest_checkpoint``) until ``cfg.algo.total_steps`` env steps.
 
     Writes only inside the run folder: ``run.latest_checkpoint`` (every ``checkpoint_every`` env
-    steps and at the end), ``run.final_checkpoint`` (at the end), ``run.train_dir`` (progress.csv
-    and TensorBoard events).
+    steps, at least every ``CHECKPOINT_MAX_INTERVAL_S``, and at the end), ``run.final_checkpoint``
+    (at the end), ``run.train_dir`` (progress.csv and TensorBoard events).
+
+    ``should_stop`` is asked at every update boundary; when it says yes (SIGTERM: ``capcli.stopping``),
+    latest.pt is written there (unless it already holds this step) and the result has ``stopped``.
     """
     start = time.perf_counter()
     algo = cfg.algo
@@ -167,8 +178,15 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | N
     buf = Rollout.allocate(algo.num_steps, algo.num_envs, cfg.env.team_size, env.obs_dim, env.cap_dim, device)
     steps_per_update = algo.num_steps * algo.num_envs
     session_steps, session_start = 0, time.perf_counter()
+    saved_steps, saved_at = (steps if resumed else None), time.monotonic()
+    stopped = False
     try:
         while steps < algo.total_steps:
+            if should_stop is not None and should_stop():  # an update boundary: the state is whole
+                if steps > 0 and saved_steps != steps:
+                    ckpt.save(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates), run.latest_checkpoint)
+                stopped = True
+                break
             if algo.anneal_lr:
                 for group in parts.optimizer.param_groups:
                     group["lr"] = algo.learning_rate * (1.0 - steps / algo.total_steps)
@@ -190,15 +208,19 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | N
                           "update_s": t2 - t1}
                 losses["learning_rate"] = parts.optimizer.param_groups[0]["lr"]
                 log(logger, timing, episodes, losses)
-            if steps // algo.checkpoint_every > (steps - steps_per_update) // algo.checkpoint_every:
+            due = steps // algo.checkpoint_every > (steps - steps_per_update) // algo.checkpoint_every
+            if due or time.monotonic() - saved_at >= CHECKPOINT_MAX_INTERVAL_S:
                 ckpt.save(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates), run.latest_checkpoint)
+                saved_steps, saved_at = steps, time.monotonic()
                 run.write_status("running", steps=steps, updates=updates)  # what a resume would start from
             if on_progress is not None:
                 on_progress({"steps": steps, "total_steps": algo.total_steps, "sps": sps,
                              "ep_return_mean": episodes.get("return", float("nan")), "updates": updates})
-        final = ckpt.checkpoint(parts, cfg, obs, stats, steps, updates)
-        ckpt.save(final, run.latest_checkpoint)
-        ckpt.save(final, run.final_checkpoint)
+        if not stopped:
+            final = ckpt.checkpoint(parts, cfg, obs, stats, steps, updates)
+            ckpt.save(final, run.latest_checkpoint)
+            ckpt.save(final, run.final_checkpoint)
     finally:
         logger.close()
-    return TrainResult(steps, updates, stats.last.get("return", float("nan")), time.perf_counter() - start, resumed)
+    return TrainResult(steps, updates, stats.last.get("return", float("nan")), time.perf_counter() - start, resumed,
+                       stopped)

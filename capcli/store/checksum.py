@@ -2,8 +2,9 @@
 
 The sidecar holds the sha256 of the new file and of the one it replaces (the first line is the
 new one). It is published just before the checkpoint itself, so a crash between the two renames
-leaves a file whose digest is still listed. A checkpoint without a sidecar (written before
-sidecars existed) is checked by its zip CRCs instead. Only hashlib and zipfile: no torch.
+leaves a file whose digest is still listed. A checkpoint without a sidecar is refused: a deleted
+sidecar, or a file copied in without one, cannot be told from an altered file (a zip CRC check
+passes any valid checkpoint, another run's included). Only hashlib and zipfile: no torch.
 """
 
 from __future__ import annotations
@@ -61,23 +62,46 @@ def checkpoint_problem(path: str | Path) -> str:
     if not path.is_file():
         return f"checkpoint {path} does not exist; {fix}"
     try:
-        if sidecar(path).is_file():
-            listed = _listed(path)
-            actual = _digest_file(path)
-            if actual not in listed:
-                return (f"checkpoint {path} does not match its checksum in {sidecar(path).name} "
-                        f"(sha256 {actual[:12]}..., expected {listed[0][:12] if listed else '?'}...): it is "
-                        f"corrupt; {fix}")
-            return ""
-        with zipfile.ZipFile(path) as z:
-            bad = z.testzip()
-        if bad is not None:
-            return f"checkpoint {path} is corrupt (member {bad} fails its CRC); {fix}"
-    except zipfile.BadZipFile as err:
-        return f"checkpoint {path} is truncated or corrupt ({err}); {fix}"
+        return _digest_problem(path, _digest_file(path), fix)
     except OSError as err:
         return f"checkpoint {path} cannot be read ({err.strerror or err}); {fix}"
+
+
+def _digest_problem(path: Path, actual: str, fix: str) -> str:
+    if not sidecar(path).is_file():
+        return (f"checkpoint {path} has no checksum file {sidecar(path).name} beside it (deleted, or the checkpoint "
+                f"was copied in without it), so it cannot be verified as this run's; {fix}")
+    listed = _listed(path)
+    if actual not in listed:
+        try:
+            with zipfile.ZipFile(path) as z:
+                z.testzip()
+        except zipfile.BadZipFile as err:
+            return f"checkpoint {path} is truncated or corrupt ({err}); {fix}"
+        except OSError:
+            pass
+        return (f"checkpoint {path} does not match its checksum in {sidecar(path).name} "
+                f"(sha256 {actual[:12]}..., expected {listed[0][:12] if listed else '?'}...): it is "
+                f"corrupt; {fix}")
     return ""
+
+
+def read_verified(path: str | Path) -> tuple[bytes, str]:
+    """The bytes of checkpoint ``path`` and their sha256, read once, after checking them against the sidecar
+    (``CorruptCheckpointError`` otherwise): what is loaded is exactly what was verified."""
+    path = Path(path)
+    fix = "retrain the run with `capcli train --force` (or delete the file to resume from scratch)"
+    if not path.is_file():
+        raise CorruptCheckpointError(f"checkpoint {path} does not exist; {fix}")
+    try:
+        data = path.read_bytes()
+        digest = hashlib.sha256(data).hexdigest()
+        problem = _digest_problem(path, digest, fix)
+    except OSError as err:
+        problem = f"checkpoint {path} cannot be read ({err.strerror or err}); {fix}"
+    if problem:
+        raise CorruptCheckpointError(problem)
+    return data, digest
 
 
 def verify_checkpoint(path: str | Path) -> None:

@@ -30,11 +30,17 @@ def print_runs(store: Path) -> None:
         note = record.get("error", "") if status in ("failed", "corrupt") else ""
         if status == "corrupt" and not note:
             note = run.checkpoint_problem()
-        if status == "interrupted":
-            note = "resumes from its last checkpoint on the next capcli train"
         steps = record.get("steps")
         if not isinstance(steps, int) or isinstance(steps, bool):
             steps = 0
+        if status == "interrupted":
+            how = "stopped by SIGTERM; " if str(record.get("error", "")).startswith("stopped by SIGTERM") else ""
+            # (a Ctrl-C or a kill says nothing more: the steps column and the note say where it resumes)
+            if run.latest_checkpoint.is_file():
+                note = f"{how}resumes from its checkpoint (step {steps:,}) on the next capcli train"
+            else:
+                note = f"{how}no checkpoint yet: the next capcli train starts it from scratch"
+                steps = 0
         rows.append((run.experiment, run.env, run.arch, str(run.seed), status, f"{steps:,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
     print_table(

@@ -23,7 +23,7 @@ STATE_DECIMALS = 4
 """Positions, velocities and loads are stored to 0.1 mm: plenty for replay, and compact."""
 
 JSON_METADATA_KEYS = ("config", "teams", "world", "sizes", "env_seeds", "stochastic")
-INT_METADATA_KEYS = ("seed", "split_seed", "episodes_per_team", "num_episodes")
+INT_METADATA_KEYS = ("seed", "split_seed", "episodes_per_team", "num_episodes", "checkpoint_steps")
 IDENTITY_COLUMNS = ("experiment", "env", "arch", "seed", "split")
 
 EPISODE_SCHEMA = {
