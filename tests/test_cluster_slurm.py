@@ -10,6 +10,12 @@ signal at the first check within ``signal_delay_s + 30`` s of the limit, so with
 limit and ``signal_delay_s=10`` the job gets USR2 20 to 50 s after it starts (after
 submitit installed its handler), requeues itself with ``scontrol requeue`` while its
 ``max_num_timeout`` lasts, and exits; the requeued job resumes from ``checkpoints/latest.pt``.
+
+The SIGTERM test: preemption and ``scancel`` send SIGTERM well before any limit. ``scancel
+--signal=TERM`` delivers it to the job's steps (the training process), which writes latest.pt at its
+next update boundary, records the run ``interrupted`` and returns; the sweep ends with exit 143.
+The budget has no periodic checkpoint, so the re-run can only resume from the one written on
+SIGTERM, and its final weights must equal an uninterrupted twin's.
 """
 
 from __future__ import annotations
@@ -129,3 +135,54 @@ def test_time_limit_requeue_resumes_to_the_same_weights(slurm_env, tmp_path):
     table = _capcli(slurm_env, "runs", "--store", str(slurm_store))
     assert table.returncode == 0 and "done" in table.stdout
     print(json.dumps({"budget_steps": budget, "requeues": requeues, "wall_s": round(time.time() - started)}))
+
+
+def _progress_rows(run: RunDir) -> int:
+    try:
+        return max(len(run.progress_csv.read_text().splitlines()) - 1, 0)
+    except OSError:
+        return 0
+
+
+def test_sigterm_before_the_limit_checkpoints_and_the_rerun_resumes_to_the_same_weights(slurm_env, tmp_path):
+    budget = _budget(slurm_env, tmp_path, seconds=40)
+    common = ["experiment=smoke", f"algo.total_steps={budget}", f"algo.checkpoint_every={10**9}"]
+    slurm_store, ref_store = tmp_path / "slurm", tmp_path / "ref"
+    sweep = ["train", "-m", *common, *SLURM, "hydra.launcher.timeout_min=5", f"store.root={slurm_store}"]
+    job = _popen(slurm_env, *sweep)
+    ref = _popen(slurm_env, "train", *common, f"store.root={ref_store}")
+    run = RunDir.of(slurm_store, "smoke", "hsn", "ca_cc_gnn", 0)
+    try:
+        deadline = time.time() + 300
+        while _progress_rows(run) < 2 and time.time() < deadline and job.poll() is None:
+            time.sleep(0.2)
+        assert _progress_rows(run) >= 2, "the Slurm job never started training"
+        queue = subprocess.run(["squeue", "--noheader", "--format=%i"], capture_output=True, text=True,
+                               env=slurm_env, timeout=30)
+        (job_id,) = queue.stdout.split()
+        signalled = subprocess.run(["scancel", "--signal=TERM", job_id], capture_output=True, text=True,
+                                   env=slurm_env, timeout=30)
+        assert signalled.returncode == 0, signalled.stderr
+        job_out = job.communicate(timeout=600)[0]
+        ref_out = ref.communicate(timeout=1200)[0]
+    finally:
+        for proc in (job, ref):
+            if proc.poll() is None:
+                proc.kill()
+    assert ref.returncode == 0, ref_out
+    assert job.returncode == 143, job_out
+    record = run.read_run_json()
+    steps = record["steps"]
+    assert record["status"] == "interrupted" and 0 < steps < budget, record
+    assert f"{run.name} at step {steps:,}" in job_out and "stopped by SIGTERM" in job_out
+    assert torch.load(run.latest_checkpoint, weights_only=True)["counters"]["steps"] == steps
+    assert not run.final_checkpoint.exists()
+    again = _capcli(slurm_env, *sweep)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert run.status == "done" and run.read_run_json()["resumed"] is True
+    want = torch.load(RunDir.of(ref_store, "smoke", "hsn", "ca_cc_gnn", 0).final_checkpoint, weights_only=True)
+    got = torch.load(run.final_checkpoint, weights_only=True)
+    for key in ("actor", "critic"):
+        assert want[key].keys() == got[key].keys()
+        assert all(torch.equal(want[key][k], got[key][k]) for k in want[key]), key
+    print(json.dumps({"budget_steps": budget, "sigterm_at_step": steps}))
