@@ -17,6 +17,7 @@ from capcli.report._synth import synth_episodes, write_run_record, write_store
 from capcli.report.figures import write_figures
 from capcli.report.spec import ARCH_COLOUR
 from capcli.store.episodes import write_episode_file
+from capcli.store.identity import file_sha256
 from capcli.store.runs import RunDir
 
 ARCHS = ("id_mlp", "ca_mlp", "ca_cc_gnn")
@@ -129,7 +130,10 @@ def test_known_values_from_mcap_files(tmp_path):
         write_run_record(tmp_path, "exp", "hsn", "ca_gnn", seed)
         path = RunDir.of(tmp_path, "exp", "hsn", "ca_gnn", seed).path / "eval" / "train.mcap"
         rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
-        write_episode_file(path, {"experiment": "exp", "env": "hsn", "arch": "ca_gnn", "seed": seed, "split": "train"},
+        run = RunDir.of(tmp_path, "exp", "hsn", "ca_gnn", seed)
+        meta = {"experiment": "exp", "env": "hsn", "arch": "ca_gnn", "seed": seed, "split": "train",
+                "checkpoint_sha256": file_sha256(run.final_checkpoint)}
+        write_episode_file(path, meta,
                            [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()} for r in rows])
     out = build_report(tmp_path, "exp", tmp_path / "rep")
     summary = pd.read_csv(out / "summary.csv").set_index("metric")

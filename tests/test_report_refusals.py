@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from capcli.report._synth import synth_episodes, write_run_record, write_store
 from capcli.store.episodes import read_metadata, write_episode_file
+from capcli.store.identity import file_sha256
 from capcli.store.runs import RunDir
 
 ARCHS = ("id_mlp", "ca_mlp")
@@ -185,7 +186,7 @@ def _short_file(run: RunDir, split: str, teams: int, metadata: dict | None = Non
     df = synth_episodes(run.env, run.arch, run.seed, split, teams=teams, episodes=2)
     rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
     meta = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed, "split": split,
-            **(metadata or {})}
+            "checkpoint_sha256": file_sha256(run.final_checkpoint), **(metadata or {})}
     path = run.eval_path(split)
     write_episode_file(path, meta, [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
                                     for r in rows])
@@ -260,3 +261,29 @@ def test_runs_from_several_revisions_are_counted_at_a_glance(store, tmp_path):
     assert "aaaaaaaaaaaa (2 runs)" in rev and "bbbbbbbbbbbb+dirty (1 run)" in rev
     assert " (5 runs)" in rev  # the rest, at this checkout's revision
     assert "runs from 3 revisions" in glance(out)
+
+
+def test_episode_file_of_another_run_is_refused_and_named(store, tmp_path):
+    """An episode file copied into another run's eval/ (issue 18: it made CA(MLP) vanish from the
+    report) is refused with both identities, never pooled under either name."""
+    import shutil
+
+    source = RunDir.of(store, "default", "hsn", "id_mlp", 0).eval_path("new-teams")
+    target = run_of(store).eval_path("new-teams")
+    shutil.copyfile(source, target)
+    out = tmp_path / "out"
+    message = refused(report(store, out), out)
+    assert f"{target}: its metadata names run" in message and "id_mlp" in message
+    assert "cannot be credited to the run it sits in" in message
+
+
+def test_episodes_of_an_older_model_are_refused(store, tmp_path):
+    """After a retrain (here: a new final checkpoint) the old episodes no longer match its digest."""
+    from capcli.store.checksum import write_checked
+
+    run = run_of(store)
+    write_checked(run.final_checkpoint, b"retrained weights")
+    out = tmp_path / "out"
+    message = refused(report(store, out), out)
+    assert f"{run.eval_path('train')}: it was made from checkpoint sha256" in message
+    assert "capcli evaluate --force" in message

@@ -168,6 +168,7 @@ def write_store(
     """A synthetic result store: eval/<split>.mcap per run and split, train/progress.csv per run, and
     (``records``) each run's config.yaml, run.json and final checkpoint (``write_run_record``)."""
     from capcli.store.episodes import write_episode_file
+    from capcli.store.identity import file_sha256
     from capcli.store.runs import RunDir
 
     written = []
@@ -184,6 +185,8 @@ def write_store(
                     df = synth_episodes(env, arch, seed, split, means=means, teams=teams, episodes=episodes,
                                         experiment=experiment)
                     metadata = {"experiment": experiment, "env": env, "arch": arch, "seed": seed, "split": split}
+                    if records:  # made from the run's final checkpoint, as `capcli evaluate` records it
+                        metadata["checkpoint_sha256"] = file_sha256(run.final_checkpoint)
                     rows = df.drop(columns=["experiment", "env", "arch", "seed"]).to_dict("records")
                     path = run.eval_path(split)
                     write_episode_file(path, metadata, _plain(rows))

@@ -34,6 +34,7 @@ from capcli.report.setup import (
 )
 from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
 from capcli.store.episodes import concat_episode_tables, read_episode_table, read_metadata
+from capcli.store.identity import episode_file_problem
 from capcli.store.runs import RETURN_KEY, STEP_KEY, CorruptRunError, RunDir, episode_key, find_runs
 
 log = logging.getLogger("capcli.report")
@@ -167,6 +168,7 @@ def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
         per_size = (pc.value_counts(table["team_size"]).to_pylist() if table.num_rows else [])
         facts = {"episodes": table.num_rows, "expected": expected_episodes(metadata),
                  "repaired_from": metadata.get("repaired_from") or None,
+                 "identity_problem": episode_file_problem(run.path, metadata),
                  "per_size": {int(v["values"]): int(v["counts"]) for v in per_size}}
         return "ok", (table, {**settings, **facts})
     except Exception as err:  # any failure of one file is that file's, named
@@ -174,13 +176,13 @@ def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
 
 
 def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
-    """Fill identity values the file's metadata lacks from the run folder (the layout is truth)."""
-    fallback = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed, "split": split}
-    for key, value in fallback.items():
+    """The run folder's identity on every row: the layout is truth (a file whose metadata names another
+    run is refused by ``refuse_unvouched``, never pooled under the name it carries)."""
+    truth = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed, "split": split}
+    for key, value in truth.items():
         column = table[key]
-        table = table.set_column(
-            table.column_names.index(key), key, pc.fill_null(column, pa.scalar(value, column.type))
-        )
+        table = table.set_column(table.column_names.index(key), key,
+                                 pa.array([value] * table.num_rows, column.type))
     sizes = table["team_size"]  # a file without team sizes cannot be reported: KeyError names it
     if sizes.null_count:
         raise ValueError(f"{sizes.null_count} episode(s) without a team_size")
@@ -307,6 +309,14 @@ def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_part
         data.caveats.append(
             f"**{_count(len(unfinished), 'run')} not done, pooled anyway** (`--allow-unfinished`): "
             + "; ".join(f"{run.name} ({_unfinished(run, data)})" for run in unfinished))
+    foreign = [(row["file"], row["identity_problem"]) for _, row in data.evals.iterrows()
+               if isinstance(row.get("identity_problem"), str)] if "identity_problem" in data.evals else []
+    if foreign:
+        raise UserError(
+            f"{_count(len(foreign), 'episode file')} of experiment {data.experiment!r} in {where} cannot be "
+            "credited to the run it sits in, and a report never pools such a file:\n  "
+            + "\n  ".join(f"{path}: {why}" for path, why in foreign)
+        )
     check_setups(data.setups, data.experiment)
     check_evaluations(data.evals, data.experiment)
     partial = _partial_files(data)
