@@ -176,8 +176,10 @@ def _true_means(claim: engine.Claim, spread: Spread, effect: str) -> dict[tuple,
         # margin: boundary pairs on their margin; paper: "marginally better" archs half a margin ahead
         share = {"margin": 1.0, "paper": 0.5}.get(effect, 0.0) if kinds != {"better"} else 0.0
         offsets = _offsets(claim, metric) if share else {}
-        if effect == "paper":
-            offsets = {a: max(o, 0.0) for a, o in offsets.items()}  # the paper's statement is true: no one worse
+        if effect == "paper":  # the statement is true: comparable pairs equal but for "marginally better" leads
+            leaders = {c.a for c in claim.checks if c.kind == "better" and c.metric == metric
+                       and c.a in _comparable_archs(claim, metric) and c.b in _comparable_archs(claim, metric)}
+            offsets = {a: float(a in leaders) for a in offsets}
         beats = {"paper": _delta(claim, spread, metric), "margin": LARGE_EFFECT if offsets else 0.0}.get(effect, 0.0)
         level_mean = {(size, arch): spread.base(key) + sign * levels[arch] * beats * spread.sd[key]
                       for size in claim.sizes for key in [(claim.env, claim.split, size, metric)] for arch in archs}
