@@ -159,6 +159,8 @@ def train(
                                   help="Run every combination (implied by a comma list)."),
     force: bool = typer.Option(False, "--force",
                                help="Retrain runs that are done, failed or corrupt from scratch."),
+    extend: bool = typer.Option(False, "--extend",
+                                help="Continue runs to a larger algo.total_steps from their last checkpoint."),
     cfg: Optional[str] = typer.Option(None, "--cfg", help="Print the composed config (job, hydra or all) and exit."),
     store: Optional[Path] = typer.Option(None, "--store", help="Root of the result store (same as store.root=PATH)."),
     config_dir: Optional[Path] = typer.Option(
@@ -178,7 +180,7 @@ def train(
                 from capcli.orchestration.config import user_config_override
 
                 overrides.append(user_config_override(config_dir))
-            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg)
+            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend)
     except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
         message = str(err) if str(err) else "interrupted; run the same command again to resume"
         if isinstance(err, stopping.Terminated) and str(err) == "stopped by SIGTERM":

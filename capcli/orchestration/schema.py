@@ -200,6 +200,9 @@ class TrainConfig:
     env and the small networks stall on intra-op parallelism; scale out with parallel jobs instead."""
     force: bool = False
     """Retrain from scratch even if the run is done (set by ``capcli train --force``)."""
+    extend: bool = False
+    """Continue a done or interrupted run to a larger ``algo.total_steps`` from its last checkpoint (set by
+    ``capcli train --extend``); the result equals a run trained to that budget from the start."""
 
     def __post_init__(self) -> None:
         _check(isinstance(self.seed, int) and 0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)", self.seed)

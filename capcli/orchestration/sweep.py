@@ -55,6 +55,40 @@ def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> 
     return diffs
 
 
+_EXTENDABLE = ("algo.total_steps", "experiment.description")
+"""What ``--extend`` may change: the budget (and the note that describes it)."""
+
+
+def _extension_problem(diffs: list[str], old: dict[str, Any], new: dict[str, Any], record: dict[str, Any],
+                       run: RunDir) -> str:
+    """'' when the config change ``diffs`` is a budget extension that ``--extend`` asked for and that continues
+    exactly (the result equals a run trained to the new budget from the start), else the refusal."""
+    changed = [d.split(":", 1)[0] for d in diffs]
+    shown = "; ".join(diffs[:4])
+    steps = int(record.get("steps", 0) or 0)
+    new_total = int(new["algo"]["total_steps"])
+    only_budget = set(changed) <= set(_EXTENDABLE) and "algo.total_steps" in changed
+    if not new.get("extend"):
+        hint = (" or train it further from its checkpoint with --extend" if only_budget and new_total > steps
+                else "")
+        return (f"this run exists with a different config ({shown}); retrain it with --force{hint}, or use "
+                "another experiment name")
+    if not only_budget:
+        others = [c for c in changed if c not in _EXTENDABLE]
+        return (f"--extend continues a run to a larger algo.total_steps and changes nothing else, but this run's "
+                f"config also differs in {', '.join(others) or 'nothing but its description'} ({shown}); "
+                "retrain it with --force or use another experiment name")
+    if new_total <= steps:
+        return (f"--extend needs algo.total_steps above the {steps:,} env steps this run already has "
+                f"(got {new_total:,})")
+    if old["algo"].get("anneal_lr") or new["algo"].get("anneal_lr"):
+        return ("cannot extend: algo.anneal_lr=true ties the learning rate to algo.total_steps, so a longer run "
+                "would not be the run trained to that budget from the start; retrain it with --force")
+    if not run.latest_checkpoint.exists():
+        return f"cannot extend: {run.latest_checkpoint} is missing, so there is nothing to continue from"
+    return ""
+
+
 def _clear_run(run: RunDir) -> None:
     import shutil
 
@@ -102,27 +136,33 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                     and run.config_path.exists() and _config_diff(run.config(), new_config)):
                 _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
                 record = {}
+            extended_from = None
+            checked_config = new_config  # what the checkpoint to resume from must have been made with
             if record and run.config_path.exists():
-                diffs = _config_diff(run.config(), new_config)
-                if diffs:
-                    outcome["error"] = (f"this run exists with a different config ({'; '.join(diffs[:4])}); "
-                                        "retrain it with --force or use another experiment name")
+                old_config = run.config()
+                diffs = _config_diff(old_config, new_config)
+                problem = _extension_problem(diffs, old_config, new_config, record, run) if diffs else ""
+                if problem:
+                    outcome["error"] = problem
                     return outcome
+                if diffs:
+                    extended_from, checked_config = int(record.get("steps", 0)), old_config
             if record.get("status") == "done" and (problem := run.checkpoint_problem()):
                 outcome["error"] = problem
                 return outcome
-            if record.get("status") == "done":
+            if record.get("status") == "done" and extended_from is None:
                 outcome.update(status="skipped", steps=record.get("steps", 0),
                                error="already done", **{"return": record.get("return", float("nan"))})
                 return outcome
             resumed = run.latest_checkpoint.exists()
-            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint, run, new_config)):
+            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint, run, checked_config)):
                 run.write_status("failed", error=problem)
                 outcome["error"] = problem
                 return outcome
             write_config(run.path, cfg)
+            extension = {} if extended_from is None else {"extended_from": extended_from}
             run.write_status("running", drop=("traceback", "finished"), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                             pid=os.getpid(), resumed=resumed, error="", **versions())
+                             pid=os.getpid(), resumed=resumed, error="", **extension, **versions())
             try:
                 from capcli import ppo
 
@@ -293,11 +333,15 @@ def _check_store(root: str) -> None:
         ) from None
 
 
-def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None) -> int:
+def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None,
+                  extend: bool = False) -> int:
     """What ``capcli train`` does; returns the exit code."""
     from capcli.orchestration.progress import print_sweep_table
 
     overrides = list(overrides)
+    if force and extend:
+        raise UserError("--force retrains from scratch and --extend continues from the last checkpoint; "
+                        "give one of them")
     if cfg_only is not None and cfg_only not in ("job", "hydra", "all"):
         raise UserError(f"--cfg must be job, hydra or all, got {cfg_only!r}")
     if cfg_only:
@@ -317,6 +361,8 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     argv = overrides + [f"hydra.run.dir={hydra_dir}", f"hydra.sweep.dir={hydra_dir}"]
     if force:
         argv.append("force=true")
+    if extend:
+        argv.append("extend=true")
     if multirun:
         argv.insert(0, "--multirun")
     _IN_PROCESS_RESULTS.clear()
