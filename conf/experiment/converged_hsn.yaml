@@ -8,8 +8,10 @@ defaults:
   - override /algo: mappo
 experiment:
   name: converged
-  description: "HSN to 3M env steps (15% of the paper's 20M), where the training curves have flattened"
-  revision: 7d71f87  # the capcli revision these runs were trained at (run.json has the exact one)
+  description: "HSN to 5M env steps (25% of the paper's 20M), where every training curve gains under 2% per 0.5M"
+  # the capcli revision these runs were trained at (run.json has the exact one). They were trained to 3M
+  # first, then continued to 5M with `capcli train --extend`, which equals training to 5M from the start.
+  revision: 7d71f87
 env:
   variant: paper
   team_size: 4
@@ -21,7 +23,7 @@ arch:
   aggregation: paper
 algo:
   name: mappo
-  total_steps: 3000000
+  total_steps: 5000000
   num_envs: 64
   num_steps: 81
   learning_rate: 0.0005
