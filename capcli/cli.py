@@ -354,6 +354,10 @@ def report(
     allow_partial: bool = typer.Option(
         False, "--allow-partial",
         help="Pool episode files rewritten by `capcli store repair` or short of episodes; REPORT.md lists them."),
+    compare: Optional[str] = typer.Option(
+        None, "--compare", metavar="KEY[,KEY...]",
+        help="Put the runs' settings of these config keys side by side (e.g. algo.ent_coef,env.variant or arch) "
+             "with probabilities of improvement, instead of judging the paper's claims."),
 ) -> None:
     """Tables, figures and a verdict on each of the paper's claims, from the finished runs in the store.
 
@@ -380,8 +384,10 @@ def report(
     building = target.parent / f".{target.name}.building-{os.getpid()}"
     try:
         try:
+            from capcli.report.compare import parse_keys
+
             build_report(store=store, experiment=experiment, out=building, allow_unfinished=allow_unfinished,
-                         allow_partial=allow_partial)
+                         allow_partial=allow_partial, compare=parse_keys(compare) if compare is not None else ())
         except Exception:
             if stopping.received():  # an interrupt that a library turned into its own error
                 raise stopping.Terminated() from None

@@ -200,6 +200,9 @@ class TrainConfig:
     env and the small networks stall on intra-op parallelism; scale out with parallel jobs instead."""
     force: bool = False
     """Retrain from scratch even if the run is done (set by ``capcli train --force``)."""
+    sweep_keys: list[str] = field(default_factory=list)
+    """The config keys (dotted) that the command's sweep varies besides env, arch and seed (set by
+    ``capcli train``); each setting of them trains into its own folder of the store (``store.runs.setting_name``)."""
     extend: bool = False
     """Continue a done or interrupted run to a larger ``algo.total_steps`` from its last checkpoint (set by
     ``capcli train --extend``); the result equals a run trained to that budget from the start."""

@@ -30,7 +30,7 @@ from capcli.orchestration.schema import TrainConfig
 from capcli.provenance import versions
 from capcli.store.atomic import atomic_write_json
 from capcli.store.identity import INCIDENTAL_KEYS, INCIDENTAL_PATHS
-from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, write_config
+from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
 
 # Keys that may differ between two invocations of the same run without changing its result: top-level ones,
 # and when checkpoints are written (a resume is exact from any update boundary).
@@ -38,8 +38,42 @@ _INCIDENTAL_KEYS = INCIDENTAL_KEYS
 _INCIDENTAL_PATHS = INCIDENTAL_PATHS
 
 
+IDENTITY_KEYS = ("experiment", "env", "arch", "seed")
+"""Keys (and config groups) that already name a run's folder: a sweep over them needs no setting."""
+_NOT_SETTINGS = ("hydra", "store", "force", "extend", "sweep_keys")
+"""Overrides that never make a setting: Hydra's own, where the store is, and the CLI's flags."""
+
+
+def setting_of(cfg: TrainConfig) -> dict[str, Any]:
+    """{dotted key: value} of the keys the sweep varies (``cfg.sweep_keys``); a config group stands for its
+    option's name (``algo`` -> ``algo.name``)."""
+    config = asdict(cfg)
+    setting = {}
+    for key in cfg.sweep_keys:
+        value: Any = config
+        for part in key.split("."):
+            value = value.get(part) if isinstance(value, dict) else None
+        setting[key] = value.get("name") if isinstance(value, dict) else value
+    return setting
+
+
 def run_dir_for(cfg: TrainConfig) -> RunDir:
-    return RunDir.of(cfg.store.root, cfg.experiment.name, cfg.env.name, cfg.arch.name, cfg.seed)
+    return RunDir.of(cfg.store.root, cfg.experiment.name, cfg.env.name, cfg.arch.name, cfg.seed,
+                     setting_name(setting_of(cfg)))
+
+
+def swept_keys(overrides: Sequence[str]) -> list[str]:
+    """The keys that ``overrides`` sweep over (comma lists, ``range()``, ``choice()``...), other than those that
+    already name a run (``IDENTITY_KEYS``) and the store's and Hydra's own."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    keys = []
+    for override in OverridesParser.create().parse_overrides(list(overrides)):
+        key = override.key_or_group
+        if (override.is_sweep_override() and key not in IDENTITY_KEYS
+                and key.split(".")[0].split("/")[0] not in _NOT_SETTINGS):
+            keys.append(key)
+    return sorted(set(keys))
 
 
 def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
@@ -161,6 +195,8 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 return outcome
             write_config(run.path, cfg)
             extension = {} if extended_from is None else {"extended_from": extended_from}
+            if cfg.sweep_keys:
+                extension["setting"] = setting_of(cfg)
             run.write_status("running", drop=("traceback", "finished"), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                              pid=os.getpid(), resumed=resumed, error="", **extension, **versions())
             try:
@@ -354,6 +390,9 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     check_launcher(overrides)  # Slurm or Ray asked for but not installed or not reachable: one message
     jobs = _validate(overrides)
     multirun = multirun or _is_sweep(overrides)
+    if keys := swept_keys(overrides):  # each setting of these trains into its own folder
+        overrides = overrides + [f"sweep_keys=[{','.join(keys)}]"]
+        jobs = _validate(overrides)
     _check_store(jobs[0].store.root)
     hydra_root = Path(jobs[0].store.root) / ".hydra"
     hydra_root.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ Parts: ``load`` (store -> frames), ``stats`` (seed scores, bootstrap CIs, compar
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from capcli.store.atomic import atomic_write_text
@@ -19,10 +20,11 @@ __all__ = ["build_report"]
 
 
 def build_report(store: Path, experiment: str | None = None, out: Path | None = None,
-                 allow_unfinished: bool = False, allow_partial: bool = False) -> Path:
+                 allow_unfinished: bool = False, allow_partial: bool = False, compare: Sequence[str] = ()) -> Path:
     """Write the report of one experiment into ``out`` (default STORE/<experiment>/report); returns it.
     ``allow_unfinished``: pool runs that are not done; ``allow_partial``: pool repaired or short episode
-    files; either way REPORT.md lists them at a glance."""
+    files; either way REPORT.md lists them at a glance. ``compare``: config keys whose settings are put side
+    by side (``report.compare``) instead of the paper's claims."""
     from capcli.report import claims, document, figures, load, setup, stats, tables
 
     start = time.perf_counter()
@@ -33,7 +35,16 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
 
     data = load.load_store(store, name)
     # refused before anything is written: unvouched runs and files, mixed setups and evaluation settings
-    load.refuse_unvouched(data, allow_unfinished, allow_partial)
+    if compare:  # a key that cannot be compared is the first thing to say
+        from capcli.report.compare import check_keys
+
+        check_keys(data.setups, compare)
+    load.refuse_unvouched(data, allow_unfinished, allow_partial, compare)
+    if compare:
+        from capcli.report.compare import write_report
+
+        write_report(data, compare, out, time.perf_counter() - start)
+        return out
     setups = setup.env_setups(data.setups, data.evals)
     scores = stats.seed_scores(data.episodes)
     summary = tables.study_order(stats.summarise(scores, stats.episode_spread(data.episodes)))

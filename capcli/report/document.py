@@ -18,7 +18,8 @@ from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, arch_sort_key
 from capcli.report.tables import markdown_table, study_order, summary_markdown
 
 
-def _command() -> str:
+def command_line() -> str:
+    """The capcli command that is writing the report, as a user would type it."""
     argv = sys.argv[:]
     if argv and Path(argv[0]).name in ("capcli", "__main__.py"):
         argv[0] = "capcli"
@@ -69,7 +70,7 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
     lines = [
         f"# Report: experiment `{data.experiment}`", "",
         f"- store: `{data.store.resolve()}`",
-        f"- command: `{_command()}` (capcli {__version__})",
+        f"- command: `{command_line()}` (capcli {__version__})",
         f"- written: {time.strftime('%Y-%m-%d %H:%M:%S %Z')} in {seconds:.1f} s",
         f"- runs: {len(data.runs)}; episode files read: {len(data.files)}; episodes: {len(data.episodes):,}",
         "",

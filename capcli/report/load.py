@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -186,7 +187,9 @@ def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
     sizes = table["team_size"]  # a file without team sizes cannot be reported: KeyError names it
     if sizes.null_count:
         raise ValueError(f"{sizes.null_count} episode(s) without a team_size")
-    return table.set_column(table.column_names.index("team_size"), "team_size", sizes.cast(pa.int64()))
+    table = table.set_column(table.column_names.index("team_size"), "team_size", sizes.cast(pa.int64()))
+    # the run folder (runs of one env, arch and seed differ in their sweep setting: report --compare)
+    return table.append_column("run", pa.array([run.name] * table.num_rows, pa.string()))
 
 
 CURVE_METRICS = ("quota_met", "steps_to_quota")
@@ -221,10 +224,10 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             continue
         if "steps_to_quota" not in curve.columns:
             curve = curve.drop(columns=["quota_met"], errors="ignore")
-        frame = curve.assign(env=run.env, arch=run.arch, seed=run.seed)
-        frames.append(frame.reindex(columns=["env", "arch", "seed", "step", "return", *CURVE_METRICS]))
+        frame = curve.assign(env=run.env, arch=run.arch, seed=run.seed, run=run.name)
+        frames.append(frame.reindex(columns=["env", "arch", "seed", "run", "step", "return", *CURVE_METRICS]))
     if not frames:
-        return pd.DataFrame(columns=["env", "arch", "seed", "step", "return", *CURVE_METRICS])
+        return pd.DataFrame(columns=["env", "arch", "seed", "run", "step", "return", *CURVE_METRICS])
     return pd.concat(frames, ignore_index=True)
 
 
@@ -268,7 +271,8 @@ def read_config(run: RunDir) -> tuple[dict | None, str]:
 # --- what the report refuses to pool --------------------------------------------------------
 
 
-def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_partial: bool = False) -> None:
+def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_partial: bool = False,
+                     compare: Sequence[str] = ()) -> None:
     """UserError for the first kind of run or file the report cannot vouch for, in this order: runs without
     a readable config, runs not done, mixed setups (``check_setups``), mixed evaluation settings
     (``check_evaluations``: a file evaluated with fewer teams says so, rather than reading as short),
@@ -317,7 +321,7 @@ def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_part
             "credited to the run it sits in, and a report never pools such a file:\n  "
             + "\n  ".join(f"{path}: {why}" for path, why in foreign)
         )
-    check_setups(data.setups, data.experiment)
+    check_setups(data.setups, data.experiment, compare)
     check_evaluations(data.evals, data.experiment)
     partial = _partial_files(data)
     if partial:

@@ -12,7 +12,7 @@ different evaluation settings.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -108,21 +108,25 @@ def _differences(frame: pd.DataFrame, keys: list[str], label: str) -> list[str]:
     return out
 
 
-def check_setups(frame: pd.DataFrame, experiment: str) -> None:
-    """UserError naming the keys that differ when one env's runs mix setups."""
+def check_setups(frame: pd.DataFrame, experiment: str, compare: Sequence[str] = ()) -> None:
+    """UserError naming the keys that differ when one env's runs mix setups (other than the keys ``compare``
+    names: ``capcli report --compare``)."""
     if frame.empty:
         return
-    problems = []
+    problems, keys = [], set()
     for env, runs in frame.groupby("env", sort=True):
-        diffs = _differences(runs, setup_keys(runs), "run")
-        if diffs:
-            problems.append(f"{env}: " + "; ".join(diffs))
+        differing = [k for k in setup_keys(runs) if k not in compare and runs[k].astype(str).nunique() > 1]
+        keys.update(differing)
+        if differing:
+            problems.append(f"{env}: " + "; ".join(_differences(runs, differing, "run")))
     if problems:
+        named = ",".join(sorted(keys | set(compare)))
         raise UserError(
             f"experiment {experiment!r} mixes training setups within an env, and a report never pools them:\n  "
             + "\n  ".join(problems)
-            + "\nKeep each setup in an experiment of its own (train with experiment.name=NAME), "
-            "or retrain the odd runs with the same settings as the rest."
+            + f"\nTo put the setups side by side, compare them: `capcli report --compare {named}`. Or keep each "
+            "setup in an experiment of its own (train with experiment.name=NAME), or retrain the odd runs with "
+            "the same settings as the rest."
         )
 
 

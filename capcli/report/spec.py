@@ -52,8 +52,14 @@ def arch_colour(key: str) -> str:
     return ARCH_COLOUR.get(key, OTHER_COLOUR)
 
 
+EXTRA_ORDER: tuple[str, ...] = ()
+"""Groups that are not archs of the study, in the order to show them (``report.compare.group_styles`` sets it)."""
+
+
 def arch_sort_key(key: str) -> tuple[int, str]:
-    return (ARCH_ORDER.index(key) if key in ARCH_ORDER else len(ARCH_ORDER), key)
+    if key in ARCH_ORDER:
+        return (ARCH_ORDER.index(key), key)
+    return (len(ARCH_ORDER) + (EXTRA_ORDER.index(key) if key in EXTRA_ORDER else len(EXTRA_ORDER)), key)
 
 
 applies = study.applies

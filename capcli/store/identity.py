@@ -24,7 +24,7 @@ so it loads with ``torch.load(weights_only=True)``: ``experiment``, ``env``, ``a
 refuse a checkpoint whose identity is not its folder's (``checkpoint_mismatch``).
 
 The config digest leaves out the keys that may differ between two invocations of the same run
-without changing its result (``force``, ``extend``, ``store``, ``device``, ``torch_threads``,
+without changing its result (``force``, ``extend``, ``sweep_keys``, ``store``, ``device``, ``torch_threads``,
 ``algo.checkpoint_every``) and the free-text ``experiment.description``. No torch here: the light
 commands (runs, report) import this.
 """
@@ -40,7 +40,7 @@ from typing import Any
 
 from capcli.store.runs import RunDir
 
-INCIDENTAL_KEYS = ("force", "extend", "store", "device", "torch_threads")
+INCIDENTAL_KEYS = ("force", "extend", "sweep_keys", "store", "device", "torch_threads")
 """Top-level config keys that never change what a run trains (sweep.py's config diff skips them too)."""
 INCIDENTAL_PATHS = ("algo.checkpoint_every",)
 """Nested keys that never change what a run trains: when latest.pt is written (a resume is exact from any

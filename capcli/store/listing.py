@@ -41,10 +41,9 @@ def print_runs(store: Path) -> None:
             else:
                 note = f"{how}no checkpoint yet: the next capcli train starts it from scratch"
                 steps = 0
-        rows.append((run.experiment, run.env, run.arch, str(run.seed), status, f"{steps:,}",
+        rows.append((run.experiment, run.env, run.arch, run.setting or "-", str(run.seed), status, f"{steps:,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
-    print_table(
-        f"runs in {store}",
-        ("experiment", "env", "arch", "seed", "status", "steps", "last return", "updated", "note"),
-        rows,
-    )
+    columns = ("experiment", "env", "arch", "setting", "seed", "status", "steps", "last return", "updated", "note")
+    if not any(run.setting for run in runs):  # a store without sweeps over other keys keeps its old table
+        columns, rows = columns[:3] + columns[4:], [row[:3] + row[4:] for row in rows]
+    print_table(f"runs in {store}", columns, rows)

@@ -1,8 +1,9 @@
 """Run folders of the result store: layout, status, config snapshot, and a per-run lock.
 
 ``STORE/<experiment>/<env>/<arch>/seed_<k>/`` holds everything of one run (docs/architecture.md,
-"The result store"). ``RunDir`` is the only code that spells this layout; the names of the
-training log's columns that the report reads are defined here too.
+"The result store"); a run of a sweep over other keys sits one level deeper, in its setting's folder:
+``STORE/<experiment>/<env>/<arch>/<setting>/seed_<k>/`` (``setting_name``). ``RunDir`` is the only code
+that spells this layout; the names of the training log's columns that the report reads are defined here too.
 The lock is an ``fcntl.flock`` on ``.lock``: the kernel drops it when its process dies, so a
 killed trainer never leaves a lock that blocks the next one.
 """
@@ -35,6 +36,39 @@ _RECORD_TYPES: dict[str, tuple[type, ...]] = {
 
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 """Names that become folders of the store: letters, digits, ``_ . -``; no separators, no ``..``, no leading dot."""
+
+
+SETTING_VALUE = re.compile(r"[A-Za-z0-9_.+-]{1,40}")
+"""Values spelled out in a setting's folder name; any other value (or too long a name) gives a digest."""
+MAX_SETTING_NAME = 120
+
+
+def setting_name(setting: dict[str, Any]) -> str:
+    """The folder name of a sweep's setting ({dotted key: value}): ``algo.ent_coef=0.05,env.variant=paper``
+    (keys sorted), or ``setting=<sha256[:12]>`` when a value is not a plain word or the name would be long
+    (run.json's ``setting`` then says which values it stands for). '' for no setting. Always holds '=',
+    which no experiment, env or arch name may, so the layout stays unambiguous."""
+    if not setting:
+        return ""
+    parts = [f"{k}={_spelled(v)}" for k, v in sorted(setting.items())]
+    name = ",".join(parts)
+    if len(name) <= MAX_SETTING_NAME and all(SETTING_VALUE.fullmatch(p.split("=", 1)[1]) for p in parts):
+        return name
+    import hashlib
+
+    return "setting=" + hashlib.sha256(json.dumps(setting, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _spelled(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if value is None:
+        return "null"
+    return str(value)
+
+
+def is_setting_name(part: str) -> bool:
+    return "=" in part and "/" not in part and not part.startswith(".") and ".." not in part
 
 
 def check_name(key: str, value: object) -> None:
@@ -74,27 +108,39 @@ class RunDir:
     path: Path
 
     @classmethod
-    def of(cls, root: str | Path, experiment: str, env: str, arch: str, seed: int) -> RunDir:
-        """The run folder of (experiment, env, arch, seed) under the store ``root``; every part must be a safe
-        name (``check_name``), so the folder is always inside ``root``."""
+    def of(cls, root: str | Path, experiment: str, env: str, arch: str, seed: int, setting: str = "") -> RunDir:
+        """The run folder of (experiment, env, arch, [setting,] seed) under the store ``root``; every part must
+        be a safe name (``check_name``; ``setting`` a ``setting_name``), so the folder is always inside ``root``."""
         for key, value in (("experiment.name", experiment), ("env.name", env), ("arch.name", arch)):
             check_name(key, value)
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
-        return cls(Path(root) / experiment / env / arch / f"seed_{seed}")
+        if setting and not is_setting_name(setting):
+            raise ValueError(f"{setting!r} is not a setting's folder name (see setting_name)")
+        base = Path(root) / experiment / env / arch
+        return cls((base / setting if setting else base) / f"seed_{seed}")
 
     # --- identity, from the layout ---------------------------------------------------
     @property
+    def setting(self) -> str:
+        """The sweep setting's folder name ('' for a run that a sweep over other keys did not make)."""
+        return self.path.parts[-2] if is_setting_name(self.path.parts[-2]) else ""
+
+    @property
+    def _depth(self) -> int:
+        return 1 if self.setting else 0
+
+    @property
     def experiment(self) -> str:
-        return self.path.parts[-4]
+        return self.path.parts[-4 - self._depth]
 
     @property
     def env(self) -> str:
-        return self.path.parts[-3]
+        return self.path.parts[-3 - self._depth]
 
     @property
     def arch(self) -> str:
-        return self.path.parts[-2]
+        return self.path.parts[-2 - self._depth]
 
     @property
     def seed(self) -> int:
@@ -102,7 +148,8 @@ class RunDir:
 
     @property
     def name(self) -> str:
-        return f"{self.experiment}/{self.env}/{self.arch}/seed_{self.seed}"
+        setting = f"{self.setting}/" if self.setting else ""
+        return f"{self.experiment}/{self.env}/{self.arch}/{setting}seed_{self.seed}"
 
     # --- files -----------------------------------------------------------------------
     @property
@@ -302,12 +349,12 @@ def write_config(path: str | Path, cfg: Any) -> None:
 def find_runs(
     root: str | Path, experiment: str | None = None, env: str | None = None, arch: str | None = None
 ) -> list[RunDir]:
-    """Every run folder under ``root`` matching the filters, in a stable order."""
+    """Every run folder under ``root`` matching the filters (with or without a setting), in a stable order."""
     root = Path(root)
-    pattern = f"{experiment or '*'}/{env or '*'}/{arch or '*'}/seed_*"
-    runs = []
-    for path in root.glob(pattern):
-        if path.is_dir() and path.name.removeprefix("seed_").isdigit() and path.name.isascii():
-            runs.append(RunDir(path))
-    return sorted(runs, key=lambda r: (r.experiment, r.env, r.arch, r.seed))
+    base = f"{experiment or '*'}/{env or '*'}/{arch or '*'}"
+    plain = [p for p in root.glob(f"{base}/seed_*") if not is_setting_name(p.parent.name)]
+    swept = [p for p in root.glob(f"{base}/*=*/seed_*") if is_setting_name(p.parent.name)]
+    runs = [RunDir(path) for path in plain + swept
+            if path.is_dir() and path.name.removeprefix("seed_").isdigit() and path.name.isascii()]
+    return sorted(runs, key=lambda r: (r.experiment, r.env, r.arch, r.setting, r.seed))
 

@@ -1,0 +1,285 @@
+"""``capcli report --compare KEY[,KEY...]``: an experiment's runs side by side, grouped by named config keys.
+
+The question a researcher asks most ("does this setting help?") needs what the paper's report refuses:
+runs that differ in a setting. ``--compare`` names the keys that may differ; every other key must match
+(``setup.check_setups`` still refuses what differs unnamed). Each setting of an architecture becomes one
+group of the tables and figures (``CA(MLP) · algo.ent_coef=0.05``), and every pair of settings is compared
+per env, split and metric with the claims' machinery: the probability of improvement over seeds (rliable,
+stratified by team size, bootstrap CI) and the stratified permutation test, with Holm's correction over all
+of the report's comparisons so that "better" keeps its 5% error rate however many pairs there are.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from capcli.errors import UserError
+from capcli.report import spec
+from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, env_metrics
+from capcli.report.tables import markdown_table
+
+ALPHA = 0.05
+SEPARATOR = " · "
+PALETTE = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000",
+           "#999999", "#882255")
+"""Okabe-Ito, then two more: one colour per compared group, in the groups' order."""
+
+
+@dataclass(frozen=True)
+class Groups:
+    """Which group each run belongs to, and what each group stands for."""
+
+    keys: tuple[str, ...]
+    of_run: dict[str, str]            # run name -> group label
+    values: dict[str, dict[str, str]]  # group label -> {key: value}
+    arch: dict[str, str]              # group label -> the architecture it is a setting of
+    order: tuple[str, ...]            # groups in the order of tables and figures
+
+
+def parse_keys(text: str) -> tuple[str, ...]:
+    keys = tuple(k.strip() for k in text.split(",") if k.strip())
+    if not keys:
+        raise UserError("--compare needs at least one config key, e.g. --compare algo.ent_coef")
+    return keys
+
+
+def _value(setups: pd.DataFrame, key: str) -> pd.Series:
+    return setups["arch"] if key in ("arch", "arch.name") else setups[key]
+
+
+def check_keys(setups: pd.DataFrame, keys: Sequence[str]) -> None:
+    """UserError for a key no run's config has, or one that is the same in every run (nothing to compare),
+    naming the keys that do differ."""
+    from capcli.report.setup import setup_keys
+
+    if setups.empty:
+        return
+    known = set(setup_keys(setups)) | {"arch", "arch.name"}
+    varying = sorted(k for k in known - {"arch.name"} if _value(setups, k).astype(str).nunique() > 1)
+    for key in keys:
+        if key not in known:
+            raise UserError(
+                f"--compare {key}: no run's config has that key (or it does not change what a run learns); "
+                f"keys that differ between these runs: {', '.join(varying) or 'none'}")
+        if _value(setups, key).astype(str).nunique() < 2:
+            raise UserError(
+                f"--compare {key}: every run has {key}={_value(setups, key).iloc[0]}, so there is nothing to "
+                f"compare; keys that differ between these runs: {', '.join(varying) or 'none'}")
+
+
+def resolve_groups(setups: pd.DataFrame, keys: Sequence[str]) -> Groups:
+    """Each run's group from its config's values of ``keys`` (``check_keys`` first)."""
+    by_arch = "arch" in keys or "arch.name" in keys
+    settings = [k for k in keys if k not in ("arch", "arch.name")]
+    of_run, values, arch = {}, {}, {}
+    for _, row in setups.iterrows():
+        setting = {k: str(row[k]) for k in settings}
+        label = SEPARATOR.join([arch_label(row["arch"]), *(f"{k}={v}" for k, v in setting.items())])
+        of_run[row["run"]] = label
+        values[label] = {**({"arch": row["arch"]} if by_arch else {}), **setting}
+        arch[label] = row["arch"]
+    order = tuple(sorted(values, key=lambda g: (spec.arch_sort_key(arch[g]), _sort_values(values[g]))))
+    return Groups(tuple(keys), of_run, values, arch, order)
+
+
+def _sort_values(values: dict[str, str]) -> tuple:
+    def key(v: str):
+        try:
+            return (0, float(v), "")
+        except ValueError:
+            return (1, 0.0, v)
+
+    return tuple(key(v) for v in values.values())
+
+
+def relabel(frame: pd.DataFrame, groups: Groups) -> pd.DataFrame:
+    """``frame`` (episodes or curves, with a ``run`` column) with each row's ``arch`` replaced by its group,
+    the architecture kept as ``base_arch`` and one column per compared key."""
+    if frame.empty:
+        return frame.assign(base_arch=pd.Series(dtype=str))
+    label = frame["run"].map(groups.of_run)
+    out = frame.assign(base_arch=frame["arch"], arch=label)
+    for key in groups.keys:
+        if key not in ("arch", "arch.name"):
+            out[key] = label.map({g: v.get(key) for g, v in groups.values.items()})
+    return out[label.notna()]
+
+
+@contextmanager
+def group_styles(groups: Groups) -> Iterator[None]:
+    """Labels, colours and order for the groups while the figures are drawn (in this process)."""
+    saved = dict(spec.ARCH_LABEL), dict(spec.ARCH_COLOUR), spec.EXTRA_ORDER
+    spec.ARCH_LABEL.update({g: g for g in groups.order})
+    spec.ARCH_COLOUR.update({g: PALETTE[i % len(PALETTE)] for i, g in enumerate(groups.order)})
+    spec.EXTRA_ORDER = groups.order
+    try:
+        yield
+    finally:
+        spec.ARCH_LABEL.clear(), spec.ARCH_LABEL.update(saved[0])
+        spec.ARCH_COLOUR.clear(), spec.ARCH_COLOUR.update(saved[1])
+        spec.EXTRA_ORDER = saved[2]
+
+
+def comparisons(scores: pd.DataFrame, groups: Groups) -> pd.DataFrame:
+    """Every pair of groups (of one architecture unless ``arch`` is compared) per env, split and metric:
+    mean of each, P(A better than B) with its CI, the permutation p-values both ways and Holm's correction."""
+    from capcli.report.stats import permutation_pvalues, probability_of_improvement
+
+    by_arch = "arch" in groups.keys or "arch.name" in groups.keys
+    rows = []
+    for (env, split, metric), part in scores.groupby(["env", "split", "metric"], sort=True):
+        higher = {m.column: m.higher_is_better for m in env_metrics(env)}.get(metric)
+        if higher is None:
+            continue
+        present = [g for g in groups.order if g in set(part["arch"])]
+        families = [present] if by_arch else [[g for g in present if groups.arch[g] == a]
+                                              for a in dict.fromkeys(groups.arch[g] for g in present)]
+        for a, b in (pair for family in families for pair in itertools.combinations(family, 2)):
+            sizes = sorted(set(part.loc[part["arch"] == a, "team_size"])
+                           & set(part.loc[part["arch"] == b, "team_size"]))
+            xs = [part.loc[(part["arch"] == a) & (part["team_size"] == s), "value"].to_numpy(float) for s in sizes]
+            ys = [part.loc[(part["arch"] == b) & (part["team_size"] == s), "value"].to_numpy(float) for s in sizes]
+            if not sizes or min(len(x) for x in xs + ys) < 2:
+                continue  # one seed a side: no test
+            sign = 1.0 if higher else -1.0
+            prob = probability_of_improvement([sign * x for x in xs], [sign * y for y in ys])
+            p_a, p_b = permutation_pvalues([sign * x for x in xs], [sign * y for y in ys])
+            rows.append({"env": env, "split": split, "metric": metric, "a": a, "b": b,
+                         "sizes": ",".join(map(str, sizes)), "seeds_a": min(map(len, xs)),
+                         "seeds_b": min(map(len, ys)),
+                         "mean_a": float(np.mean([x.mean() for x in xs])),
+                         "mean_b": float(np.mean([y.mean() for y in ys])),
+                         "p_improvement": prob.estimate, "p_improvement_low": prob.low,
+                         "p_improvement_high": prob.high, "p_a_better": p_a, "p_b_better": p_b})
+    table = pd.DataFrame(rows)
+    if table.empty:
+        return table
+    order = {m.column: i for i, m in enumerate(spec.METRICS)}
+    table = table.assign(_m=table["metric"].map(order)).sort_values(["env", "split", "_m"], kind="stable")
+    table = table.drop(columns="_m").reset_index(drop=True)
+    from capcli.report.stats import holm
+
+    # two one-sided tests per pair, both in the family: a "better" either way keeps its 5%
+    both = holm(list(table["p_a_better"]) + list(table["p_b_better"]))
+    table["p_a_better_holm"], table["p_b_better_holm"] = both[: len(table)], both[len(table):]
+    table["verdict"] = [f"{a} better" if pa <= ALPHA else f"{b} better" if pb <= ALPHA else "no difference shown"
+                        for a, b, pa, pb in zip(table["a"], table["b"], table["p_a_better_holm"],
+                                                table["p_b_better_holm"])]
+    return table
+
+
+def render_comparisons(table: pd.DataFrame) -> str:
+    if table.empty:
+        return "No pair of settings has two or more seeds on each side in a split: nothing could be tested."
+    blocks = []
+    for (env, split), part in table.groupby(["env", "split"], sort=False):
+        rows = [[spec.METRIC_BY_COLUMN[r.metric].label, r.a, r.b, f"{r.mean_a:.3g} vs {r.mean_b:.3g}",
+                 f"{r.p_improvement:.2f} [{r.p_improvement_low:.2f}, {r.p_improvement_high:.2f}]",
+                 f"{r.p_a_better:.3g} / {r.p_b_better:.3g}", f"{r.p_a_better_holm:.3g} / {r.p_b_better_holm:.3g}",
+                 f"{r.seeds_a} / {r.seeds_b}", r.verdict] for r in part.itertuples()]
+        blocks.append(f"### {ENV_TITLE.get(env, env)}, {SPLIT_TITLE.get(split, split)} (team sizes "
+                      f"{part['sizes'].iloc[0]})\n\n" + markdown_table(
+                          ["metric", "A", "B", "mean A vs B", "P(A better) [95% CI]", "p A better / B better",
+                           "Holm", "seeds", "verdict"], rows))
+    return "\n\n".join(blocks)
+
+
+def _in_order(summary: pd.DataFrame, groups: Groups) -> pd.DataFrame:
+    """env, split (the study's order), team size, group (``groups.order``), metric (the spec's order)."""
+    ranks = {"split": {s: i for i, s in enumerate(spec.SPLITS)}, "arch": {g: i for i, g in enumerate(groups.order)},
+             "metric": {m.column: i for i, m in enumerate(spec.METRICS)}}
+    ranked = summary.assign(**{f"_{c}": summary[c].map(r) for c, r in ranks.items()})
+    columns = ["env", "_split", "team_size", "_arch", "_metric"]
+    return ranked.sort_values(columns, kind="stable").drop(columns=[c for c in columns if c.startswith("_")])\
+        .reset_index(drop=True)
+
+
+def render_groups(groups: Groups, status: dict[str, str]) -> str:
+    rows = []
+    for g in groups.order:
+        runs = sorted(r for r, label in groups.of_run.items() if label == g)
+        seeds = sorted(r.rsplit("seed_", 1)[1] for r in runs)
+        odd = [f"{r} ({status.get(r, '?')})" for r in runs if status.get(r) != "done"]
+        rows.append([g, *[groups.values[g].get(k, "") for k in groups.keys if k not in ("arch.name",)],
+                     f"{len(runs)} ({', '.join(seeds)})", "; ".join(odd) or "all done"])
+    headers = ["group", *[k for k in groups.keys if k != "arch.name"], "runs (seeds)", "not done"]
+    return markdown_table(headers, rows)
+
+
+def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) -> None:
+    """Tables, figures and REPORT.md of a comparison (``build_report(compare=...)``)."""
+    import time
+
+    from capcli.report import figures, stats, tables
+    from capcli.report.diagnose import one_material_runs
+    from capcli.report.document import command_line
+    from capcli.store.atomic import atomic_write_text
+
+    start = time.perf_counter()
+    check_keys(data.setups, keys)
+    groups = resolve_groups(data.setups, keys)
+    episodes, curves = relabel(data.episodes, groups), relabel(data.curves, groups)
+    scores = stats.seed_scores(episodes)
+    summary = stats.summarise(scores, stats.episode_spread(episodes))
+    if not summary.empty:
+        summary = summary.assign(base_arch=summary["arch"].map(groups.arch),
+                                 **{k: summary["arch"].map({g: v.get(k) for g, v in groups.values.items()})
+                                    for k in groups.keys if k not in ("arch", "arch.name")})
+        summary = _in_order(summary, groups)
+    with group_styles(groups):
+        tables.write_tables(episodes, summary, out)
+        figs = figures.write_figures(episodes, curves, out, workers=1)
+    table = comparisons(scores, groups)
+    tables.write_parquet(table, out / "comparisons.parquet")
+    atomic_write_text(out / "comparisons.csv", table.to_csv(index=False))
+    stuck = one_material_runs(episodes)
+
+    def rel(p: Path) -> str:
+        return str(p.relative_to(out)) if p.is_relative_to(out) else str(p)
+
+    lines = [
+        f"# Comparison: experiment `{data.experiment}`, by {', '.join(f'`{k}`' for k in keys)}", "",
+        f"- store: `{data.store.resolve()}`",
+        f"- command: `{command_line()}`",
+        f"- written: {time.strftime('%Y-%m-%d %H:%M:%S %Z')} in {seconds_so_far + time.perf_counter() - start:.1f} s",
+        f"- runs: {len(data.runs)}; episode files read: {len(data.files)}; episodes: {len(data.episodes):,}",
+        *(f"- {caveat}" for caveat in data.caveats), "",
+        "Everything but the compared keys is the same in every run (the report refuses otherwise). The paper's "
+        "claims are not judged here: run `capcli report` without `--compare` on an experiment of one setup.", "",
+        "## The groups", "", render_groups(groups, data.status), "",
+        "## Which setting is better", "",
+        f"For every pair of settings, per env, split and metric: the mean over seeds of each (seed score = mean "
+        f"over a seed's episodes, averaged over team sizes), the probability that a seed of A scores better than "
+        f"a seed of B (1 = always, 0.5 = no difference; rliable's probability of improvement, stratified by team "
+        f"size, 95% bootstrap CI), and the one-sided stratified permutation tests of A better and of B better. "
+        f"A verdict says \"better\" only when Holm's correction over all {2 * len(table)} tests of this report "
+        f"leaves p <= {ALPHA}; \"no difference shown\" is not evidence of no difference. With 3 seeds a side the "
+        "smallest p at one team size is 0.05, so one size alone cannot pass Holm: compare over several sizes "
+        "or with more seeds. Files: [comparisons.csv](comparisons.csv), "
+        "[comparisons.parquet](comparisons.parquet).", "",
+        render_comparisons(table), "",
+    ]
+    if stuck:
+        lines += ["## Runs that never deliver a material", "",
+                  "Shown per setting, and pooled in their group's numbers as they are.", ""]
+        lines += [f"- {s}" for s in stuck] + [""]
+    for heading, items in (("Warnings", data.warnings), ("Missing runs and splits", data.missing),
+                           ("Notes", data.notes)):
+        if items:
+            lines += [f"## {heading}", ""] + [f"- {m}" for m in items] + [""]
+    lines += ["## Figures", ""]
+    for f in figs:
+        lines += [f"### {f.title}", "", f"![{f.title}]({rel(f.path)})", "", f.caption, ""]
+    lines += ["## Tables", "", "Files: [summary.csv](summary.csv) (one column per compared key), "
+              "[summary.parquet](summary.parquet), [summary.md](summary.md), [episodes.parquet](episodes.parquet).",
+              ""]
+    with group_styles(groups):
+        lines += [tables.summary_markdown(summary, heading_level=3), ""]
+    atomic_write_text(out / "REPORT.md", "\n".join(lines) + "\n")
