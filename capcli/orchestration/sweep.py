@@ -29,13 +29,13 @@ from capcli.orchestration.progress import TrainProgress
 from capcli.orchestration.schema import TrainConfig
 from capcli.provenance import versions
 from capcli.store.atomic import atomic_write_json
-from capcli.store.identity import INCIDENTAL_KEYS, INCIDENTAL_PATHS
+from capcli.store.identity import INCIDENTAL_KEYS, INCIDENTAL_PATHS, NOTE_PATHS
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
 
 # Keys that may differ between two invocations of the same run without changing its result: top-level ones,
 # and when checkpoints are written (a resume is exact from any update boundary).
 _INCIDENTAL_KEYS = INCIDENTAL_KEYS
-_INCIDENTAL_PATHS = INCIDENTAL_PATHS
+_INCIDENTAL_PATHS = INCIDENTAL_PATHS + NOTE_PATHS  # free text (a preset's description) never blocks a run
 
 
 IDENTITY_KEYS = ("experiment", "env", "arch", "seed")

@@ -8,7 +8,7 @@ defaults:
   - override /algo: mappo
 experiment:
   name: converged
-  description: "HSN to 5M env steps (25% of the paper's 20M), where every training curve gains under 2% per 0.5M"
+  description: "HSN to 5M env steps (25% of the paper's 20M); the CA GNNs still gain 2-3.5% per 0.5M there"
   # the capcli revision these runs were trained at (run.json has the exact one). They were trained to 3M
   # first, then continued to 5M with `capcli train --extend`, which equals training to 5M from the start.
   revision: 7d71f87
