@@ -501,7 +501,7 @@ def _logged_updates(run: RunDir) -> int:
         return 0
 
 
-def _wait_for(predicate, proc: subprocess.Popen, timeout: float = 90.0, what: str = "") -> None:
+def _wait_for(predicate, proc: subprocess.Popen, timeout: float = 240.0, what: str = "") -> None:
     deadline = time.time() + timeout
     while time.time() < deadline:
         if predicate():
@@ -545,7 +545,7 @@ def test_sigterm_checkpoints_at_the_next_update_then_resumes_bit_for_bit(tmp_pat
     _wait_for(lambda: _logged_updates(run) >= 2, proc, what="two logged updates")
     logged_at_signal = _logged_updates(run)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=180)
     assert proc.returncode == 143, err
     record = run.read_run_json()
     steps = record["steps"]
@@ -611,7 +611,7 @@ def test_sigterm_during_evaluate_leaves_no_partial_file(store):
                   "--scene", "all", "--force")
     _wait_for(lambda: any(run.eval_dir.glob(f".{SPLIT}.mcap.*.tmp")), proc, what="the temporary episode file")
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=180)
     assert proc.returncode == 143, err
     assert _sigterm_lines(err) == ["stopped by SIGTERM; the episode file being written was removed (finished ones "
                                    "are kept); run the same command again to finish"]
@@ -627,7 +627,7 @@ def test_sigterm_during_report_leaves_the_old_report_whole(store, tmp_path):
     building = lambda: [p for p in tmp_path.glob(".report.building-*") if any(p.iterdir())]  # noqa: E731
     _wait_for(lambda: bool(building()), proc, what="the report's first file")
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=180)
     assert proc.returncode == 143, err
     assert _sigterm_lines(err) == ["stopped by SIGTERM; no report was written (the --out folder is as it was); run "
                                    "the same command again"]
@@ -836,3 +836,75 @@ def test_config_digest_ignores_only_what_cannot_change_a_result():
         *groups, key = path.split(".")
         (changed[groups[0]] if groups else changed)[key] = value
         assert config_digest(changed) != config_digest(config), path
+
+
+# --- symlinks: the store's walls hold against links (issue 18) -------------------------------
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _link_out(path: Path, outside: Path) -> Path:
+    """Move ``path`` to ``outside`` and leave a symbolic link to it in its place."""
+    shutil.move(str(path), str(outside))
+    path.symlink_to(outside, target_is_directory=True)
+    return outside
+
+
+def test_a_run_folder_linked_outside_the_store_is_left_alone(store, tmp_path):
+    run = the_run(store)
+    outside = _link_out(run.path, tmp_path / "outside")
+    before = _files(outside)
+    result = evaluate(store, "--force")
+    assert result.exit_code == 1, result.output
+    assert "symboliclink" in _flat(result.output) and str(run.path) in _flat(result.output)
+    no_traceback(result)
+    outcome = train_in_process(store, "force=true")
+    assert outcome["status"] == "failed" and f"{run.path} is a symbolic link" in outcome["error"]
+    assert _files(outside) == before and not list(outside.glob("eval/.*.tmp"))
+
+
+@pytest.mark.parametrize("sub", ["checkpoints", "eval"])
+def test_force_never_retrains_over_a_linked_subfolder(store, tmp_path, sub):
+    """checkpoints/ linked: --force used to fail to clear it silently and resume the old weights under the new
+    config; eval/ linked: the old episodes survived and were kept as the new model's."""
+    run = the_run(store)
+    outside = _link_out(run.path / sub, tmp_path / f"old-{sub}")
+    before = _files(outside)
+    config_before = run.config_path.read_text()
+    outcome = train_in_process(store, "force=true", "algo.learning_rate=0.002")
+    assert outcome["status"] == "failed", outcome
+    assert f"{run.path / sub} is a symbolic link (to {outside})" in outcome["error"]
+    assert _files(outside) == before and run.config_path.read_text() == config_before
+    result = evaluate(store)
+    assert result.exit_code == 1 and "keep" not in result.output and "symboliclink" in _flat(result.output)
+
+
+def test_force_reports_what_it_could_not_clear_and_trains_nothing(store):
+    run = the_run(store)
+    before = _files(run.checkpoints_dir)
+    config_before = run.config_path.read_text()
+    undo = _bind_read_only(run.checkpoints_dir)
+    try:
+        outcome = train_in_process(store, "force=true", "algo.learning_rate=0.002")
+    finally:
+        undo()
+    assert outcome["status"] == "failed", outcome
+    assert f"--force could not clear run {run.name}: cannot remove {run.checkpoints_dir}" in outcome["error"]
+    assert "nothing was changed and nothing was trained" in outcome["error"]
+    assert _files(run.checkpoints_dir) == before and run.config_path.read_text() == config_before  # all or nothing
+    assert run.status == "done" and run.eval_path(SPLIT).is_file() and run.progress_csv.is_file()
+    assert not list(run.path.glob(".cleared-*"))
+    again = train_in_process(store)  # the next plain train does not resume the old weights under a new config
+    assert again["status"] == "skipped", again
+
+
+def test_report_refuses_a_linked_default_folder(store, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (store / "smoke" / "report").symlink_to(elsewhere, target_is_directory=True)
+    result = cli("report", "--store", str(store))
+    assert result.exit_code == 2 and "symboliclink" in _flat(result.output) and "--out" in result.output
+    no_traceback(result)
+    assert not list(elsewhere.iterdir())

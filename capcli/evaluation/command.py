@@ -240,7 +240,10 @@ def evaluate_store(options: EvalOptions) -> int:
     todo = []
     for run in runs:
         reason = _skip_reason(run, options)
-        if reason is not None and reason.startswith("checkpoint "):  # a corrupt final checkpoint: an error
+        if problem := run.link_problem():  # never write (eval/, locks) through a link out of the store
+            say(f"FAILED {run.name}: {problem}")
+            outcomes.append(Outcome(run.name, "failed", note=problem))
+        elif reason is not None and reason.startswith("checkpoint "):  # a corrupt final checkpoint: an error
             say(f"FAILED {run.name}: {reason}")
             outcomes.append(Outcome(run.name, "failed", note=reason))
         elif reason is not None:
@@ -303,6 +306,7 @@ def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: di
     from capcli.store.runs import RunLockedError
 
     try:
+        run.check_no_links()  # again, now that it is about to be written
         with run.eval_lock(options.split):
             path = run.eval_path(options.split)
             if path.exists() and not options.force and not _stale(run, path):  # written while we waited

@@ -124,12 +124,45 @@ def _extension_problem(diffs: list[str], old: dict[str, Any], new: dict[str, Any
 
 
 def _clear_run(run: RunDir) -> None:
+    """Remove what a retrain replaces, all or nothing; ``UserError`` naming what could not be removed (the run is
+    then not trained: old weights or episodes must never survive under a new config).
+
+    Each part is first renamed into ``.cleared-<pid>/`` in the run folder (one rename each, undone if a later
+    one fails, so a run is never left half-cleared with its old checkpoints resumable), then deleted."""
     import shutil
 
-    for sub in (run.checkpoints_dir, run.train_dir, run.eval_dir):
-        shutil.rmtree(sub, ignore_errors=True)
-    for f in (run.run_json_path, run.config_path):
-        f.unlink(missing_ok=True)
+    run.check_no_links()  # never delete through a link (checked again here: the caller holds the lock now)
+    trash = run.path / f".cleared-{os.getpid()}"
+    parts = [p for p in (run.checkpoints_dir, run.train_dir, run.eval_dir, run.config_path, run.run_json_path)
+             if p.exists() or p.is_symlink()]
+    moved: list[Path] = []
+    try:
+        trash.mkdir(exist_ok=True)
+        for part in parts:
+            os.rename(part, trash / part.name)
+            moved.append(part)
+    except OSError as err:
+        for part in reversed(moved):  # put back what was moved: the run stays as it was
+            try:
+                os.rename(trash / part.name, part)
+            except OSError:
+                pass
+        try:
+            trash.rmdir()
+        except OSError:
+            pass
+        raise UserError(f"--force could not clear run {run.name}: cannot remove {err.filename or run.path} "
+                        f"({err.strerror or err}); nothing was changed and nothing was trained (fix the permissions "
+                        "or remove it by hand, then run again)") from None
+    problems: list[str] = []
+    for old in [trash, *run.path.glob(".cleared-*")]:
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old, onerror=lambda fn, path, info: problems.append(
+                f"{path} ({getattr(info[1], 'strerror', None) or info[1]})"))
+    if problems:
+        raise UserError(f"--force cleared run {run.name} but could not delete {'; '.join(problems[:5])}"
+                        + (f" and {len(problems) - 5} more" if len(problems) > 5 else "")
+                        + "; nothing was trained (remove these by hand, then run again)")
 
 
 class TrainInterrupted(KeyboardInterrupt):
@@ -153,6 +186,9 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
     outcome: dict[str, Any] = {"run": run.name, "path": str(run.path), "status": "failed", "steps": 0,
                                "return": float("nan"), "wall_s": 0.0, "error": ""}
     started = time.time()
+    if problem := run.link_problem():  # before the lock: even .lock must not be written through a link
+        outcome["error"] = problem
+        return outcome
     try:
         with run.lock():
             try:
@@ -162,14 +198,18 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                     outcome["error"] = str(err)
                     return outcome
                 record = {}
-            if cfg.force:
-                _clear_run(run)
-                record = {}
             new_config = asdict(cfg)
-            if (record and record.get("status") != "done" and not run.latest_checkpoint.exists()
-                    and run.config_path.exists() and _config_diff(run.config(), new_config)):
-                _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
-                record = {}
+            try:
+                if cfg.force:
+                    _clear_run(run)
+                    record = {}
+                if (record and record.get("status") != "done" and not run.latest_checkpoint.exists()
+                        and run.config_path.exists() and _config_diff(run.config(), new_config)):
+                    _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
+                    record = {}
+            except UserError as err:
+                outcome["error"] = str(err)
+                return outcome
             extended_from = None
             checked_config = new_config  # what the checkpoint to resume from must have been made with
             if record and run.config_path.exists():
@@ -358,6 +398,9 @@ def _check_store(root: str) -> None:
     path = Path(root)
     if path.exists() and not path.is_dir():
         raise UserError(f"store.root={root} is a file; point store.root at a folder (default: runs)")
+    if (path / ".hydra").is_symlink():
+        raise UserError(f"{path / '.hydra'} is a symbolic link (to {os.readlink(path / '.hydra')}): capcli writes "
+                        f"only inside the store {root}; replace it with a real folder (or remove it)")
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / f".write-test-{os.getpid()}"

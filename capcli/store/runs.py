@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
 import re
 import time
 from collections.abc import Iterator
@@ -88,6 +89,10 @@ class CorruptRunError(UserError):
     """run.json exists but cannot be read."""
 
 
+class OutsideStoreError(UserError):
+    """A path capcli would write or delete is a symbolic link, so it may resolve outside the store."""
+
+
 PROGRESS_CSV = "progress.csv"
 """The training log in ``train/`` (SB3's CSV writer), one row per logged update."""
 STEP_KEY = "time/total_timesteps"
@@ -150,6 +155,44 @@ class RunDir:
     def name(self) -> str:
         setting = f"{self.setting}/" if self.setting else ""
         return f"{self.experiment}/{self.env}/{self.arch}/{setting}seed_{self.seed}"
+
+    @property
+    def root(self) -> Path:
+        """The store root this run folder sits in (``STORE`` of ``STORE/<experiment>/<env>/<arch>/seed_<k>``)."""
+        return self.path.parents[3]
+
+    def link_problem(self) -> str:
+        """'' when every path of this run that capcli may write or delete is a real file or folder inside the
+        store (the root itself may be a link), else the first symbolic link, where it points, and what to do.
+
+        A link anywhere below the root can take a write or a ``--force`` delete outside the store (a run
+        folder linked elsewhere), or let old files survive a retrain (``checkpoints/`` or ``eval/`` linked to
+        the previous run's), so commands leave such a run alone. ``os.walk`` never follows links."""
+        candidates = [self.path.parents[2], self.path.parents[1], self.path.parent, self.path]
+        for path in candidates:
+            if path.is_symlink():
+                return self._link_message(path)
+        if not self.path.is_dir():
+            return ""
+        for folder, dirs, files in os.walk(self.path):
+            for name in sorted(dirs + files):
+                if (Path(folder) / name).is_symlink():
+                    return self._link_message(Path(folder) / name)
+        return ""
+
+    def _link_message(self, path: Path) -> str:
+        try:
+            target = os.readlink(path)
+        except OSError:
+            target = "?"
+        return (f"{path} is a symbolic link (to {target}): capcli writes and deletes only real files and folders "
+                f"inside the store {self.root}, so it leaves run {self.name} alone; replace the link with a copy "
+                "of what it points to (or remove it), then run the command again")
+
+    def check_no_links(self) -> None:
+        """Raise ``OutsideStoreError`` (the message of ``link_problem``) when the run has a link in it."""
+        if problem := self.link_problem():
+            raise OutsideStoreError(problem)
 
     # --- files -----------------------------------------------------------------------
     @property
