@@ -908,3 +908,76 @@ def test_report_refuses_a_linked_default_folder(store, tmp_path):
     assert result.exit_code == 2 and "symboliclink" in _flat(result.output) and "--out" in result.output
     no_traceback(result)
     assert not list(elsewhere.iterdir())
+
+
+# --- stored YAML and broken configs: one message, never a hang (issue 18 §5) ------------------
+
+
+def _flat_spaces(text: str) -> str:
+    """Output with its line wrapping undone (words keep their spaces)."""
+    return " ".join(text.split())
+
+
+def _alias_bomb(levels: int = 9) -> str:
+    """The "billion laughs": 1.2 KB whose nine levels of nine aliases expand to 9**9 values."""
+    text = 'l0: &l0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]\n'
+    for k in range(1, levels):
+        text += f"l{k}: &l{k} [" + ", ".join([f"*l{k - 1}"] * 9) + "]\n"
+    return text
+
+
+BROKEN_CONFIGS = {
+    "alias bomb": (_alias_bomb, "uses more than 16 YAML aliases"),
+    "2 MB": (lambda: "env: {name: hsn}\npad: " + "x" * (2 << 20) + "\n", "is over 1,048,576 bytes"),
+    "a list": (lambda: "- env\n- arch\n", "holds a list, not a mapping of settings"),
+    "invalid YAML": (lambda: "env: {name: hsn\nalgo: [\n", "is not valid YAML (line"),
+    "total_steps abc": (lambda: None, "has a value of the wrong type: algo.total_steps is 'abc', not an integer"),
+    "empty": (lambda: "", "is empty"),
+}
+
+
+def _break_config(run: RunDir, case: str) -> str:
+    make, why = BROKEN_CONFIGS[case]
+    text = make()
+    if text is None:
+        text = run.config_path.read_text().replace("total_steps: 1024", "total_steps: abc")
+        assert "total_steps: abc" in text
+    run.config_path.write_text(text)
+    return why
+
+
+@pytest.mark.parametrize("case", list(BROKEN_CONFIGS))
+def test_a_broken_config_yaml_is_one_message_from_train_evaluate_and_report(store, tmp_path, case):
+    run = the_run(store)
+    why = _break_config(run, case)
+    outcome = train_in_process(store)  # what the train job does with the run
+    assert outcome["status"] == "failed" and f"{run.config_path} {why}" in outcome["error"], outcome
+    assert "--force" in outcome["error"]
+    result = evaluate(store, "--force")
+    assert result.exit_code == 1 and why.replace(" ", "") in _flat(result.output), result.output
+    no_traceback(result)
+    out = tmp_path / "new-report"
+    report = cli("report", "--store", str(store), "--out", str(out))
+    assert report.exit_code == 2 and f"its config.yaml {why}" in _flat_spaces(report.output), report.output
+    no_traceback(report)
+    assert not out.exists() and not list(tmp_path.glob(".new-report*"))
+
+
+def test_train_cli_names_a_config_yaml_that_holds_a_list(store):
+    run = the_run(store)
+    _break_config(run, "a list")
+    result = cli("train", *SMOKE, f"store.root={store}")
+    assert result.exit_code == 1, result.output
+    assert "holdsalist,notamappingofsettings" in _flat(result.output)
+    no_traceback(result)
+
+
+def test_evaluate_says_it_cannot_read_a_deleted_config(store):
+    run = the_run(store)
+    run.config_path.unlink()
+    result = evaluate(store, "--force")
+    assert result.exit_code == 1, result.output
+    flat = _flat(result.output)
+    assert f"{run.config_path}cannotberead(Nosuchfileordirectory)".replace(" ", "") in flat
+    assert "cannotwrite" not in flat
+    no_traceback(result)

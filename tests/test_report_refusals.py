@@ -82,7 +82,10 @@ CONFIG_DAMAGE = {
     "not a mapping": (lambda p: p.write_text("- env\n- arch\n"),
                       "its config.yaml holds a list, not a mapping of settings"),
     "empty": (lambda p: p.write_text(""), "its config.yaml is empty"),
-    "no settings": (lambda p: p.write_text("hello\n"), "its config.yaml has none of the env, arch and algo settings"),
+    "a single value": (lambda p: p.write_text("hello\n"),
+                       "its config.yaml holds the single value 'hello', not a mapping of settings"),
+    "no settings": (lambda p: p.write_text("hello: world\n"),
+                    "its config.yaml has none of the env, arch and algo settings"),
 }
 
 

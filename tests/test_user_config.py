@@ -78,7 +78,7 @@ def test_bad_config_folders_name_the_file(myconf: Path, tmp_path: Path) -> None:
     broken.write_text("name: hsn\n  comm_radius: [0.5\n")
     result = runner.invoke(app, ["train", "--config-dir", str(myconf), "experiment=mine", "--cfg", "job"])
     assert result.exit_code == 2
-    assert f"{broken}: not valid YAML (line 2" in result.output.replace("\n", "")
+    assert f"{broken} is not valid YAML (line 2" in result.output.replace("\n", "")
     assert "Traceback" not in result.output and result.output.count("error:") == 1
     broken.write_text("name: hsn\n")
     (myconf / "arch" / "ca_mlp.yaml").write_text("name: ca_mlp\n")

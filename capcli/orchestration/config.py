@@ -56,9 +56,10 @@ def user_config_override(config_dir: str | Path) -> str:
 
     The folder holds group options beside capcli's (``experiment/*.yaml``, ``env/``, ``arch/``,
     ``algo/``), composed and validated the same way. It is checked first, so a missing folder, a
-    broken YAML file or an option named like one of capcli's own is one message naming the file.
+    broken YAML file (or one too large, or an alias bomb: ``stored_yaml``) or an option named like one
+    of capcli's own is one message naming the file.
     """
-    import yaml
+    from capcli.store.stored_yaml import load_yaml
 
     path = Path(config_dir).expanduser()
     if not path.is_dir():
@@ -68,13 +69,7 @@ def user_config_override(config_dir: str | Path) -> str:
     path = path.resolve()
     own = conf_dir()
     for file in sorted(path.rglob("*.yaml")):
-        try:
-            yaml.safe_load(file.read_text())
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
-            where = getattr(err, "problem_mark", None)
-            at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
-            problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-            raise UserError(f"{file}: not valid YAML{at}: {problem}") from None
+        load_yaml(file, "fix it, or move it out of the folder")  # Hydra would hang on an alias bomb
         relative = file.relative_to(path)
         if relative.parts[0] in GROUPS and (own / relative).is_file():
             raise UserError(f"{file}: {relative.parts[0]}={file.stem} is one of capcli's own options, and capcli's "

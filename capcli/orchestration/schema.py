@@ -210,3 +210,47 @@ class TrainConfig:
     def __post_init__(self) -> None:
         _check(isinstance(self.seed, int) and 0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)", self.seed)
         _check(self.torch_threads >= 0, "torch_threads", ">= 0", self.torch_threads)
+
+
+def config_type_problem(config: dict, cls: type = TrainConfig, prefix: str = "") -> str:
+    """'' when every key of a stored ``config`` that the schema knows holds a value of the schema's type, else
+    the first that does not (``algo.total_steps is 'abc', not an integer``). Keys the schema does not know are
+    left alone: configs written by older versions may hold keys since dropped."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in config:
+            continue
+        key, value, hint = f"{prefix}{f.name}", config[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                return f"{key} is {value!r}, not a mapping of {key}.* settings"
+            if problem := config_type_problem(value, hint, f"{key}."):
+                return problem
+        elif not _accepts(hint, value):
+            return f"{key} is {value!r}, not {_type_name(hint)}"
+    return ""
+
+
+def _accepts(hint: object, value: object) -> bool:
+    import typing
+
+    options = typing.get_args(hint) if typing.get_origin(hint) is typing.Union else (hint,)
+    if value is None:
+        return type(None) in options
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    return any(
+        (t is bool and isinstance(value, bool)) or (t is int and number and isinstance(value, int))
+        or (t is float and number) or (t is str and isinstance(value, str))
+        or t not in (bool, int, float, str, type(None))
+        for t in options)
+
+
+def _type_name(hint: object) -> str:
+    import typing
+
+    options = typing.get_args(hint) if typing.get_origin(hint) is typing.Union else (hint,)
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "text", type(None): "null"}
+    return " or ".join(names.get(t, str(t)) for t in options)  # type: ignore[call-overload]

@@ -207,13 +207,13 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                         and run.config_path.exists() and _config_diff(run.config(), new_config)):
                     _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
                     record = {}
-            except UserError as err:
+                old_config = run.config() if record and run.config_path.exists() else None
+            except UserError as err:  # a link, what --force could not clear, a config.yaml that cannot be used
                 outcome["error"] = str(err)
                 return outcome
             extended_from = None
             checked_config = new_config  # what the checkpoint to resume from must have been made with
-            if record and run.config_path.exists():
-                old_config = run.config()
+            if old_config is not None:
                 diffs = _config_diff(old_config, new_config)
                 problem = _extension_problem(diffs, old_config, new_config, record, run) if diffs else ""
                 if problem:

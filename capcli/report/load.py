@@ -250,19 +250,14 @@ def _read_setups(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
 
 def read_config(run: RunDir) -> tuple[dict | None, str]:
     """(the run's config, '') or (None, what is wrong with its config.yaml)."""
-    path = run.config_path
-    if not path.exists():
+    from capcli.store.stored_yaml import StoredYamlError
+
+    if not run.config_path.exists():
         return None, "has no config.yaml"
     try:
         config = run.config()
-    except (OSError, UnicodeDecodeError) as err:
-        return None, f"its config.yaml cannot be read ({getattr(err, 'strerror', None) or err})"
-    except Exception as err:  # OmegaConf/YAML parse errors of every kind: the file is not a config
-        return None, f"its config.yaml is not valid YAML ({type(err).__name__}: {str(err).splitlines()[0][:120]})"
-    if not isinstance(config, dict):
-        return None, f"its config.yaml holds a {type(config).__name__}, not a mapping of settings"
-    if not config:
-        return None, "its config.yaml is empty"
+    except StoredYamlError as err:
+        return None, f"its config.yaml {err.problem}"
     if not any(isinstance(config.get(group), dict) for group in SETUP_GROUPS):
         return None, "its config.yaml has none of the env, arch and algo settings"
     return config, ""

@@ -304,10 +304,18 @@ class RunDir:
 
     def config(self) -> dict[str, Any]:
         """The config of this run as a nested dict, as stored (stored resolved; an interpolation such as
-        ``${oc.env:...}`` in a folder from elsewhere stays text and never reads this process's environment)."""
-        from omegaconf import OmegaConf
+        ``${oc.env:...}`` in a folder from elsewhere stays text and never reads this process's environment).
 
-        return OmegaConf.to_container(OmegaConf.load(self.config_path), resolve=False)  # type: ignore[return-value]
+        ``StoredYamlError`` (a ``UserError`` naming config.yaml) when it cannot be read, is empty, too large, an
+        alias bomb, not a mapping, or holds a value of the wrong type for a key the schema knows."""
+        from capcli.orchestration.schema import config_type_problem
+        from capcli.store.stored_yaml import StoredYamlError, load_mapping
+
+        fix = f"retrain run {self.name} with `capcli train --force` (it writes a new config.yaml)"
+        config = load_mapping(self.config_path, fix)
+        if problem := config_type_problem(config):
+            raise StoredYamlError(self.config_path, f"has a value of the wrong type: {problem}", fix)
+        return config
 
     # --- lock ------------------------------------------------------------------------
     @property
