@@ -30,6 +30,15 @@ TEAM_SIZES: dict[str, tuple[int, ...]] = {
 """Default team sizes of each evaluation split."""
 TRAINING_TEAM_SIZE = 4
 NUM_TRAINING_TEAMS = 5
+TRAINING_TEAM_SIZES: dict[str, tuple[int, ...]] = {env: (TRAINING_TEAM_SIZE,) for env in ENVS}
+"""The team sizes each env's training pool comes in (``capcli.envs.teams.training_teams``: the paper's 5
+teams of 4). A run trains on those teams, so ``env.team_size`` must be one of these; other sizes are for
+evaluation (``capcli evaluate --sizes``)."""
+MIN_EVAL_TEAM_SIZE: dict[str, tuple[int, str]] = {
+    "hsn": (2, "HSN's reward sums over pairs of robots, so a team of 1 scores 0.000, the best possible return, "
+               "whatever it does"),
+}
+"""Per env, the smallest team its metrics mean anything for, and why (envs not listed: 1)."""
 
 
 def uses_ids(arch: str) -> bool:

@@ -981,3 +981,42 @@ def test_evaluate_says_it_cannot_read_a_deleted_config(store):
     assert f"{run.config_path}cannotberead(Nosuchfileordirectory)".replace(" ", "") in flat
     assert "cannotwrite" not in flat
     no_traceback(result)
+
+
+# --- accepted, then failing late or counted twice (issue 18 §4, §5) ---------------------------
+
+
+def test_evaluate_refuses_a_team_size_named_twice(store):
+    """--sizes 3,3,4 wrote the size-3 episodes twice and counted them twice in the mean."""
+    run = the_run(store)
+    before = run.eval_path(SPLIT).read_bytes()
+    result = cli("evaluate", "--store", str(store), "--split", SPLIT, "--teams", "2", "--episodes", "2", "--sizes",
+                 "3,3,4", "--force")
+    assert result.exit_code == 2, result.output
+    assert "--sizes 3,3,4 names team size 3 more than once" in _flat_spaces(result.output)
+    assert "(--sizes 3,4)" in result.output
+    no_traceback(result)
+    assert run.eval_path(SPLIT).read_bytes() == before
+
+
+@pytest.mark.parametrize("override", ["env.team_size=1", "env.team_size=5", "env=hmt env.team_size=2"])
+def test_team_sizes_the_training_pool_lacks_fail_at_composition(tmp_path, override):
+    result = cli("train", *SMOKE, f"store.root={tmp_path / 'store'}", *override.split())
+    assert result.exit_code == 2, result.output
+    assert "env.team_size must be 4 for env" in _flat_spaces(result.output)
+    assert "5 teams of 4 robots" in _flat_spaces(result.output)
+    no_traceback(result)
+    assert not (tmp_path / "store").exists()
+
+
+def test_evaluate_refuses_sizes_at_which_hsn_scores_mean_nothing(store):
+    run = the_run(store)
+    before = run.eval_path(SPLIT).read_bytes()
+    result = cli("evaluate", "--store", str(store), "--split", SPLIT, "--teams", "2", "--episodes", "2", "--sizes",
+                 "1,4", "--force")
+    assert result.exit_code == 2, result.output
+    text = _flat_spaces(result.output)
+    assert "--sizes 1: HSN's reward sums over pairs of robots, so a team of 1 scores 0.000" in text
+    assert "give hsn sizes of at least 2 (e.g. --sizes 4)" in text
+    no_traceback(result)
+    assert run.eval_path(SPLIT).read_bytes() == before

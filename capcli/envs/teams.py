@@ -40,6 +40,7 @@ POOLS: dict[str, torch.Tensor] = {
 
 NUM_TRAINING_TEAMS = study.NUM_TRAINING_TEAMS
 TRAINING_TEAM_SIZE = study.TRAINING_TEAM_SIZE
+TRAINING_TEAM_SIZES = study.TRAINING_TEAM_SIZES  # what env.team_size is checked against at composition
 SPLITS = study.SPLITS
 DEFAULT_SIZES: dict[str, tuple[int, ...]] = study.TEAM_SIZES
 NEW_ROBOT_RANGES = {"hsn": "radius ~ U(0.2, 0.6)", "hmt": "lumber ~ U(0, 1), concrete = 1 - lumber"}

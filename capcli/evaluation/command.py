@@ -89,9 +89,27 @@ def _check(options: EvalOptions) -> list[int] | None:
     if options.teams < 1 or options.episodes < 1:
         raise UserError(f"--teams and --episodes must be >= 1, got {options.teams} and {options.episodes}")
     sizes = list(options.sizes) if options.sizes else list(study.TEAM_SIZES[options.split])
+    twice = sorted({s for s in sizes if sizes.count(s) > 1})
+    if twice:  # each would be evaluated, written and counted in the means twice
+        once = ",".join(map(str, dict.fromkeys(sizes)))
+        raise UserError(f"--sizes {','.join(map(str, sizes))} names team size {', '.join(map(str, twice))} more than "
+                        f"once; give each size once (--sizes {once})")
     if options.split == "train" and sizes != [4]:
         raise UserError(f"split 'train' holds the paper's 5 training teams of 4 robots; drop --sizes (got {sizes})")
     return sizes
+
+
+def _check_meaningful(sizes: list[int], runs: list[Any]) -> None:
+    """Refuse team sizes at which an env's return means nothing (``study.MIN_EVAL_TEAM_SIZE``): a table would
+    show them as the best results."""
+    least = {env: study.MIN_EVAL_TEAM_SIZE.get(env, (1, "")) for env in sorted({run.env for run in runs})}
+    for env, (smallest, why) in least.items():
+        small = [s for s in sizes if s < smallest]
+        if small:
+            fine = [e for e, (n, _) in least.items() if n <= min(small)]
+            big = ",".join(str(s) for s in sizes if s >= smallest) or str(smallest)
+            raise UserError(f"--sizes {','.join(map(str, small))}: {why}; give {env} sizes of at least {smallest} "
+                            f"(e.g. --sizes {big})" + (f", or evaluate only --env {fine[0]}" if fine else ""))
 
 
 def sample_teams(env_name: str, split: str, sizes: list[int], n_teams: int, split_seed: int) -> dict[int, Any]:
@@ -236,6 +254,7 @@ def evaluate_store(options: EvalOptions) -> int:
     if not runs:
         raise UserError(f"no runs in {options.store} {filters}".rstrip() + "; train some first with `capcli train`")
 
+    _check_meaningful(sizes, runs)
     outcomes: list[Outcome] = []
     todo = []
     for run in runs:

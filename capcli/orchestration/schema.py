@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from capcli.store.runs import check_name
-from capcli.study import PAPER_TOTAL_STEPS
+from capcli.study import NUM_TRAINING_TEAMS, PAPER_TOTAL_STEPS, TRAINING_TEAM_SIZE, TRAINING_TEAM_SIZES
 
 ENV_VARIANTS = {"hsn": ("paper", "reference"), "hmt": ("paper", "reference", "per_unit")}
 """Reward rules each env knows (the envs check the same at construction; this fails at composition)."""
@@ -55,6 +55,11 @@ class EnvConfig:
     def __post_init__(self) -> None:
         check_name("env.name", self.name)
         _check(self.team_size >= 1, "env.team_size", ">= 1", self.team_size)
+        pools = TRAINING_TEAM_SIZES.get(self.name)  # else the run fails on a shape after its folder exists
+        _check(pools is None or self.team_size in pools, "env.team_size",
+               f"{' or '.join(map(str, pools or ()))} for env {self.name} (its training pool is "
+               f"{NUM_TRAINING_TEAMS} teams of {TRAINING_TEAM_SIZE} robots; evaluate other sizes with "
+               "`capcli evaluate --sizes`)", self.team_size)
         _check(self.comm_radius is None or (_finite(self.comm_radius) and self.comm_radius > 0),
                "env.comm_radius", "null or a finite number > 0", self.comm_radius)
         if self.paper_total_steps is None:
