@@ -14,11 +14,16 @@ from pathlib import Path
 
 import pandas as pd
 
+from capcli.store.training_log import read_training_log
+
 FLAT = 0.02
 
 
 def windows(progress: Path, width: int) -> pd.Series:
-    frame = pd.read_csv(progress, usecols=["time/total_timesteps", "rollout/ep_return_mean"], on_bad_lines="skip")
+    frame, cut = read_training_log(progress, usecols=["time/total_timesteps", "rollout/ep_return_mean"],
+                                   on_bad_lines="skip")
+    if cut:
+        print(cut, file=sys.stderr)
     frame = frame.dropna()
     steps = frame["time/total_timesteps"]
     last = max(int(steps.max()) // width * width, width)  # the few steps past the budget join the last window

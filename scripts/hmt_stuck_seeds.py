@@ -22,6 +22,7 @@ import pandas as pd
 
 from capcli.report.spec import arch_label
 from capcli.store.runs import STEP_KEY, episode_key, find_runs
+from capcli.store.training_log import read_training_log
 
 MATERIALS = ("lumber_remaining", "concrete_remaining")
 
@@ -32,7 +33,10 @@ def load(store: Path, experiments: dict[str, str]) -> pd.DataFrame:
     for label, experiment in experiments.items():
         for run in find_runs(store, experiment=experiment):
             if run.env == "hmt" and run.progress_csv.exists():
-                log = pd.read_csv(run.progress_csv, usecols=lambda c: c in columns).rename(columns=columns)
+                log, cut = read_training_log(run.progress_csv, usecols=lambda c: c in columns)
+                if cut:
+                    print(cut, file=sys.stderr)
+                log = log.rename(columns=columns)
                 frames.append(log.assign(label=label, arch=run.arch, seed=run.seed))
     if not frames:
         raise SystemExit(f"no HMT training logs in {store} for {sorted(experiments.values())}")

@@ -1020,3 +1020,37 @@ def test_evaluate_refuses_sizes_at_which_hsn_scores_mean_nothing(store):
     assert "give hsn sizes of at least 2 (e.g. --sizes 4)" in text
     no_traceback(result)
     assert run.eval_path(SPLIT).read_bytes() == before
+
+
+# --- a training log cut mid-line (issue 18 §4) ------------------------------------------------
+
+
+def _cut_last_line(path: Path, column: str) -> tuple[float, str]:
+    """Cut ``path`` inside ``column`` of its last line, as a trainer killed mid-write leaves it; returns the
+    step of that line and the value's cut text (a number still: -311.74 becomes -31)."""
+    lines = path.read_text().splitlines()
+    header, last = lines[0].split(","), lines[-1].split(",")
+    at = header.index(column)
+    value = last[at]
+    cut = value[: max(len(value) - 3, 2)]
+    float(cut)  # the point: the cut text still reads as a number
+    text = "\n".join(lines[:-1]) + "\n" + ",".join(last[:at] + [cut])
+    path.write_text(text)  # no newline at the end
+    return float(last[header.index("time/total_timesteps")]), cut
+
+
+def test_a_training_log_cut_mid_line_drops_the_line_and_says_so(store):
+    from capcli.ppo.logger import _keep_csv_rows
+    from capcli.report.load import load_store
+    from capcli.store.runs import RETURN_KEY
+
+    run = the_run(store)
+    whole = run.progress_csv.read_text().splitlines()
+    before_last = float(whole[-2].split(",")[whole[0].split(",").index("time/total_timesteps")])
+    step, cut = _cut_last_line(run.progress_csv, RETURN_KEY)
+    data = load_store(store, "smoke")
+    assert step not in set(data.curves["step"]) and data.curves["step"].max() == before_last
+    (warning,) = [w for w in data.warnings if "cut off mid-line" in w]
+    assert str(run.progress_csv) in warning and "dropped its last line" in warning
+    _, kept = _keep_csv_rows(run.progress_csv, max_step=10**9)  # a resume carries only whole lines on
+    assert kept.endswith("\n") and kept.splitlines() == whole[:-1]

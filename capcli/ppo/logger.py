@@ -14,6 +14,7 @@ from pathlib import Path
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, TensorBoardOutputFormat
 
 from capcli.store.runs import PROGRESS_CSV, STEP_KEY, episode_key
+from capcli.store.training_log import complete_text
 
 
 def log(logger: Logger, timing: dict[str, float], episodes: dict[str, float], losses: dict[str, float]) -> None:
@@ -36,10 +37,10 @@ def _keep_csv_rows(path: Path, max_step: int) -> tuple[list[str], str]:
     """
     if not path.exists() or path.stat().st_size == 0:
         return [], ""
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, [])
-        rows = [row for row in reader if STEP_KEY not in header or _step(row, header) <= max_step]
+    text, _ = complete_text(path)  # a line cut by the crash being resumed from is logged again, whole
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = next(reader, [])
+    rows = [row for row in reader if STEP_KEY not in header or _step(row, header) <= max_step]
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(header)

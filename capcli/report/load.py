@@ -37,6 +37,7 @@ from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
 from capcli.store.episodes import concat_episode_tables, read_episode_table, read_metadata
 from capcli.store.identity import episode_file_problem
 from capcli.store.runs import RETURN_KEY, STEP_KEY, CorruptRunError, RunDir, episode_key, find_runs
+from capcli.store.training_log import read_training_log
 
 log = logging.getLogger("capcli.report")
 
@@ -208,12 +209,15 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             data.notes.append(f"{run.name}: no training log (train/progress.csv)")
             continue
         try:
-            curve = pd.read_csv(path, usecols=lambda c: c in columns)
+            curve, cut = read_training_log(path, usecols=lambda c: c in columns)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
             message = f"skipped unreadable training log {path}: {err}"
             log.warning(message)
             data.warnings.append(message)
             continue
+        if cut:
+            log.warning(cut)
+            data.warnings.append(cut)
         if STEP_KEY not in curve.columns or RETURN_KEY not in curve.columns:
             data.notes.append(f"{path} has no {STEP_KEY!r} / {RETURN_KEY!r} columns: no training curve")
             continue
