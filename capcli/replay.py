@@ -39,19 +39,26 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
         hint = f"this run has: {', '.join(held)}" if held else f"run `capcli evaluate --split {split}` first"
         raise UserError(f"{path} does not exist; {hint}")
     meta = read_metadata(path)
-    summary = next((s for s in read_summaries(path) if s["episode_index"] == episode), None)
+    summary = next((s for s in read_summaries(path) if s.get("episode_index") == episode), None)
     if summary is None:
         raise UserError(
             f"{path}: no episode {episode} (episodes are numbered 0..{int(meta.get('num_episodes', 1)) - 1})"
         )
+    if problem := _summary_problem(summary) or _world_problem(meta.get("world")):
+        raise UserError(f"{path}: episode {episode} cannot be drawn: {problem}, not what capcli writes; re-run "
+                        "the evaluation with --force")
     steps = list(iter_steps(path, episode))
     if len(steps) != summary["steps"] + 1:
         raise UserError(f"{path}: episode {episode} has no per-step record (written without /state)")
-    frames = Frames(
-        positions=np.stack([s["positions"] for s in steps]),
-        loads=np.stack([s["loads"] for s in steps]),
-        capabilities=np.asarray(summary["capabilities"], dtype=np.float64),
-    )
+    try:
+        frames = Frames(
+            positions=np.stack([s["positions"] for s in steps]).astype(np.float64),
+            loads=np.stack([s["loads"] for s in steps]).astype(np.float64),
+            capabilities=np.asarray(summary["capabilities"], dtype=np.float64),
+        )
+    except (KeyError, TypeError, ValueError) as err:  # a hand-made file: ragged or missing per-step values
+        raise UserError(f"{path}: episode {episode}'s per-step records are not what capcli writes "
+                        f"({type(err).__name__}: {err}); re-run the evaluation with --force") from None
     title = _title(meta, summary)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -68,6 +75,42 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
     finally:
         Path(tmp).unlink(missing_ok=True)
     return out
+
+
+_SUMMARY_FIELDS = {"steps": int, "team_index": int, "team_size": int, "return": (int, float),
+                   "log_time_start": int, "log_time_end": int, "capabilities": list}
+
+
+def _summary_problem(summary: dict[str, Any]) -> str:
+    """'' when the fields replay reads are there with their types, else the first that is not."""
+    for key, kind in _SUMMARY_FIELDS.items():
+        value = summary.get(key)
+        if key not in summary:
+            return f"its /episode summary has no {key!r}"
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"its /episode summary has {key}={value!r}"
+    return ""
+
+
+def _world_problem(world: Any) -> str:
+    """'' when the metadata's world (arena x0, x1, y0, y1 and zones) can be drawn, or is absent (older files
+    take the env's own), else what is wrong."""
+    if not world:
+        return ""
+    arena = world.get("arena")
+
+    def numbers(value: Any, n: int) -> bool:
+        return (isinstance(value, list) and len(value) == n
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+
+    if not numbers(arena, 4):
+        return f"its metadata has world.arena={arena!r} (4 numbers: x0, x1, y0, y1)"
+    zones = world.get("zones", [])
+    if not isinstance(zones, list) or not all(isinstance(z, dict) and isinstance(z.get("name"), str)
+                                              and numbers(z.get("center"), 2) and numbers([z.get("radius")], 1)
+                                              for z in zones):
+        return f"its metadata has world.zones={str(zones)[:80]!r} (each a name, a center [x, y] and a radius)"
+    return ""
 
 
 class Frames:

@@ -1054,3 +1054,119 @@ def test_a_training_log_cut_mid_line_drops_the_line_and_says_so(store):
     assert str(run.progress_csv) in warning and "dropped its last line" in warning
     _, kept = _keep_csv_rows(run.progress_csv, max_step=10**9)  # a resume carries only whole lines on
     assert kept.endswith("\n") and kept.splitlines() == whole[:-1]
+
+
+# --- hostile episode files (issue 18 §5) ------------------------------------------------------
+
+
+def _rewrite_episode_file(path: Path, metadata: dict[str, str] | None = None, summary=None) -> None:
+    """Rewrite an episode file record by record: metadata strings replaced by ``metadata``, each /episode
+    summary passed through ``summary`` (a function of the decoded dict): valid CRCs, hostile content."""
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    with open(path, "rb") as f:
+        records = list(StreamReader(f).records)
+    channels = {r.id: r for r in records if isinstance(r, Channel)}  # the summary section repeats them
+    episode = next(c.id for c in channels.values() if c.topic == "/episode")
+    with open(path, "wb") as f:
+        writer = Writer(f, compression=CompressionType.ZSTD)
+        writer.start()
+        unique = {r.id: r for r in records if isinstance(r, Schema)}
+        schemas = {i: writer.register_schema(r.name, r.encoding, r.data) for i, r in unique.items()}
+        ids = {c.id: writer.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0), c.metadata)
+               for c in channels.values()}
+        for r in records:
+            if isinstance(r, Metadata):
+                writer.add_metadata(r.name, {**r.metadata, **(metadata or {})})
+            elif isinstance(r, Message):
+                data = r.data
+                if r.channel_id == episode and summary is not None:
+                    data = json.dumps(summary(json.loads(data))).encode()
+                writer.add_message(ids[r.channel_id], r.log_time, data, r.publish_time, r.sequence)
+        writer.finish()
+
+
+def test_an_episode_file_with_a_text_return_is_skipped_by_name(store, tmp_path):
+    """One file whose /episode.return is a string (valid CRCs) made the whole report fail on an Arrow type."""
+    run = the_run(store)
+    result = cli("evaluate", "--store", str(store), "--split", "train", "--teams", "2", "--episodes", "2")
+    assert result.exit_code == 0, result.output
+    hostile = run.eval_path(SPLIT)
+    _rewrite_episode_file(hostile, summary=lambda s: {**s, "return": "abc"} if s["episode_index"] == 1 else s)
+    out = tmp_path / "report"
+    report = cli("report", "--store", str(store), "--out", str(out))
+    assert report.exit_code == 0, report.output
+    no_traceback(report)
+    text = (out / "REPORT.md").read_text()
+    assert f"skipped unreadable episode file {hostile}" in text and "/episode field 'return' holds 'abc'" in text
+    summary = (out / "summary.csv").read_text()
+    assert ",train," in summary and SPLIT not in summary  # the report went on with the other file
+
+
+HOSTILE_METADATA = {
+    "config not JSON": ({"config": "{not json"}, None, "config is '{not json', not JSON"),
+    "seed abc": ({"seed": "abc"}, None, "seed is 'abc', not an integer"),
+    "world.arena x": ({"world": json.dumps({"arena": "x", "zones": []})}, None, "world.arena='x'"),
+    "no log_time_start": ({}, lambda s: {k: v for k, v in s.items() if k != "log_time_start"},
+                          "no 'log_time_start'"),
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE_METADATA))
+def test_replay_and_store_repair_on_hostile_metadata(store, tmp_path, case):
+    metadata, summary, why = HOSTILE_METADATA[case]
+    run = the_run(store)
+    path = run.eval_path(SPLIT)
+    _rewrite_episode_file(path, metadata, summary)
+    out = tmp_path / "episode.png"
+    result = cli("replay", str(run.path), "--split", SPLIT, "--out", str(out))
+    assert result.exit_code == 2 and why.replace(" ", "") in _flat(result.output), result.output
+    assert str(path).replace(" ", "") in _flat(result.output) and "--force" in result.output
+    no_traceback(result)
+    assert not out.exists()
+    repaired = cli("store", "repair", str(path), "--out", str(tmp_path / "r.mcap"))
+    no_traceback(repaired)
+    if case == "world.arena x":  # valid JSON, so the copy is made; replay is what cannot draw it
+        assert repaired.exit_code == 0 and "salvaged 4 of 4 episodes" in _flat_spaces(repaired.output)
+    elif case == "no log_time_start":
+        assert repaired.exit_code == 2, repaired.output
+        assert "no complete episode did (4 /episode summaries without a readable time range)" in _flat_spaces(
+            repaired.output)
+    else:
+        assert repaired.exit_code == 2 and why in _flat_spaces(repaired.output), repaired.output
+        assert not (tmp_path / "r.mcap").exists()
+
+
+def test_store_repair_out_where_it_cannot_write(store, tmp_path):
+    path = the_run(store).eval_path(SPLIT)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    result = cli("store", "repair", str(path), "--out", str(a_file / "r.mcap"))
+    assert result.exit_code == 2 and f"the folder {a_file} is a file" in _flat_spaces(result.output), result.output
+    no_traceback(result)
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    undo = _bind_read_only(folder)
+    try:
+        result = cli("store", "repair", str(path), "--out", str(folder / "r.mcap"))
+    finally:
+        undo()
+    assert result.exit_code == 2 and f"cannot write {folder / 'r.mcap'}" in _flat_spaces(result.output)
+    assert "choose another --out" in _flat_spaces(result.output)
+    no_traceback(result)
+    assert not list(folder.iterdir())
+
+
+def test_store_repair_of_a_file_cut_at_10_percent_says_its_metadata_survived(store, tmp_path):
+    path = the_run(store).eval_path(SPLIT)
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) // 10])
+    result = cli("store", "repair", str(cut))
+    assert result.exit_code == 2, result.output
+    text = _flat_spaces(result.output)
+    assert "its header and metadata survived, but no complete chunk of episodes did" in text
+    assert "not even" not in text
+    no_traceback(result)

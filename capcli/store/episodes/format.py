@@ -99,11 +99,31 @@ def metadata_strings(metadata: dict[str, Any]) -> dict[str, str]:
 
 
 def metadata_values(strings: dict[str, str]) -> dict[str, Any]:
+    """The metadata record's values (JSON ones decoded, ints as ints); ``ValueError`` naming the first key whose
+    value is not what capcli writes there."""
     out: dict[str, Any] = dict(strings)
     for key in JSON_METADATA_KEYS:
         if key in out:
-            out[key] = json.loads(out[key])
+            try:
+                out[key] = json.loads(out[key])
+            except ValueError:
+                raise ValueError(f"{key} is {out[key][:60]!r}, not JSON") from None
     for key in INT_METADATA_KEYS:
         if key in out:
-            out[key] = int(out[key])
+            try:
+                out[key] = int(out[key])
+            except ValueError:
+                raise ValueError(f"{key} is {out[key][:60]!r}, not an integer") from None
+    for key in ("config", "world", "teams", "env_seeds"):
+        if out.get(key) is not None and not isinstance(out[key], dict):
+            raise ValueError(f"{key} is {str(out[key])[:60]!r}, not a mapping")
     return out
+
+
+class EpisodeMetadataError(UserError):
+    """An episode file whose metadata record is not what capcli writes (hand-edited, or not capcli's)."""
+
+    def __init__(self, path: Path, detail: str):
+        super().__init__(f"{path}: its metadata is not what capcli writes ({detail}); re-run the evaluation "
+                         "with --force")
+        self.path = path

@@ -19,12 +19,14 @@ import numpy as np
 
 from capcli.errors import UserError
 from capcli.store.episodes.format import (
+    EPISODE_SCHEMA,
     EPISODE_TOPIC,
     IDENTITY_COLUMNS,
     MCAP_MAGIC,
     METADATA_NAME,
     STATE_TOPIC,
     EpisodeFileError,
+    EpisodeMetadataError,
     metadata_values,
 )
 
@@ -76,7 +78,10 @@ class _Reader:
     def metadata(self) -> dict[str, Any]:
         for record in self.reader.iter_metadata():
             if record.name == METADATA_NAME:
-                return metadata_values(record.metadata)
+                try:
+                    return metadata_values(record.metadata)
+                except ValueError as err:
+                    raise EpisodeMetadataError(self.path, str(err)) from None
         raise EpisodeFileError(self.path, f"it has no '{METADATA_NAME}' metadata record")
 
     def messages(self, topic: str, **bounds: int) -> Iterator[bytes]:
@@ -168,7 +173,18 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
 def read_summaries(path: str | Path) -> list[dict[str, Any]]:
     """The ``/episode`` messages of one file, in episode order."""
     with _Reader(path) as reader:
-        return [json.loads(data) for data in reader.all_messages(EPISODE_TOPIC)]
+        messages = reader.all_messages(EPISODE_TOPIC)
+    out = []
+    for k, data in enumerate(messages):
+        try:
+            summary = json.loads(data)
+        except ValueError as err:
+            raise UserError(f"{path}: /episode message {k} is not JSON ({err}); the file was not written by "
+                            "capcli as it is: re-run the evaluation with --force") from None
+        if not isinstance(summary, dict):
+            raise UserError(f"{path}: /episode message {k} is not a JSON object; re-run the evaluation with --force")
+        out.append(summary)
+    return out
 
 
 def read_episode_table(path: str | Path) -> pa.Table:
@@ -185,6 +201,7 @@ def read_episode_table(path: str | Path) -> pa.Table:
         meta = reader.metadata()
         messages = reader.all_messages(EPISODE_TOPIC)
     table = _parse_messages(messages)
+    _check_numbers(table, Path(path))
     for key in IDENTITY_COLUMNS:
         value = meta.get(key)
         column = pa.array([value] * table.num_rows, pa.int64() if key == "seed" else pa.string())
@@ -193,6 +210,33 @@ def read_episode_table(path: str | Path) -> pa.Table:
         else:
             table = table.append_column(key, column)
     return table.append_column("file", pa.array([str(path)] * table.num_rows, pa.string()))
+
+
+NUMERIC_FIELDS = tuple(k for k, v in EPISODE_SCHEMA["properties"].items() if v.get("type") in ("integer", "number"))
+"""The ``/episode`` fields the schema declares as numbers: what the statistics compute on."""
+
+
+def _check_numbers(table: pa.Table, path: Path) -> None:
+    """``UserError`` naming the file and the field when a field the schema declares numeric holds anything else
+    (text, true/false): one such file made the whole report fail on a type, so readers skip it by name."""
+    import pyarrow as pa
+
+    for name in NUMERIC_FIELDS:
+        if name in table.column_names:
+            kind = table[name].type
+            if not (pa.types.is_integer(kind) or pa.types.is_floating(kind) or pa.types.is_null(kind)):
+                example = next((v for v in map(_json_value, table[name].to_pylist())
+                                if not isinstance(v, (int, float)) or isinstance(v, bool)), table[name][0].as_py())
+                raise UserError(f"{path}: /episode field {name!r} holds {example!r} where the format has a number; "
+                                "the file was not written by capcli as it is: re-run the evaluation with --force")
+
+
+def _json_value(value: Any) -> Any:
+    """A value as the message held it (``_table_from_rows`` keeps a column of mixed kinds as JSON text)."""
+    try:
+        return json.loads(value) if isinstance(value, str) else value
+    except ValueError:
+        return value
 
 
 def _parse_messages(messages: list[bytes]) -> pa.Table:
@@ -298,21 +342,29 @@ def read_episodes(paths: Iterable[str | Path]) -> pd.DataFrame:
 
 def iter_steps(path: str | Path, episode: int) -> Iterator[dict[str, Any]]:
     """The ``/state`` messages of one episode (by ``episode_index``), arrays as numpy."""
+    summaries = {s.get("episode_index"): s for s in read_summaries(path)}
+    summary = summaries.get(episode)
+    if summary is None:
+        numbers = [k for k in summaries if isinstance(k, int)]
+        held = f"0..{max(numbers)}" if numbers else "none"
+        raise UserError(f"{path}: no episode {episode} in this file (it holds episodes {held})")
+    bounds = {"starting_at": summary.get("log_time_start"), "ending_at": summary.get("log_time_end")}
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in bounds.values()):
+        raise UserError(f"{path}: episode {episode}'s summary has no log_time_start/log_time_end (where its steps "
+                        "are), not what capcli writes; re-run the evaluation with --force")
     with _Reader(path) as reader:
-        summaries = {s["episode_index"]: s for s in map(json.loads, reader.all_messages(EPISODE_TOPIC))}
-        summary = summaries.get(episode)
-        if summary is None:
-            held = f"0..{max(summaries)}" if summaries else "none"
-            raise UserError(f"{reader.path}: no episode {episode} in this file (it holds episodes {held})")
-        bounds = {"starting_at": summary["log_time_start"], "ending_at": summary["log_time_end"]}
         for data in reader.messages(STATE_TOPIC, **bounds):
-            step = json.loads(data)
-            if step["episode_index"] != episode:
-                continue
-            for key in ("positions", "velocities", "loads"):
-                step[key] = np.asarray(step[key], dtype=np.float64)
-            if step["actions"] is not None:
-                step["actions"] = np.asarray(step["actions"], dtype=np.int64)
+            try:
+                step = json.loads(data)
+                if step["episode_index"] != episode:
+                    continue
+                for key in ("positions", "velocities", "loads"):
+                    step[key] = np.asarray(step[key], dtype=np.float64)
+                if step["actions"] is not None:
+                    step["actions"] = np.asarray(step["actions"], dtype=np.int64)
+            except (KeyError, TypeError, ValueError) as err:
+                raise UserError(f"{path}: a /state message of episode {episode} is not what capcli writes "
+                                f"({type(err).__name__}: {err}); re-run the evaluation with --force") from None
             yield step
 
 

@@ -40,9 +40,8 @@ def _salvage(path: Path) -> tuple[list[Any], bool]:
 def repair(path: str | Path, out: str | Path | None = None) -> str:
     """Write the complete episodes of ``path`` to ``out`` (default ``FILE.repaired.mcap``)."""
     from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.writer import CompressionType, Writer
 
-    from capcli.store.episodes.format import CHUNK_SIZE, EPISODE_TOPIC, METADATA_NAME
+    from capcli.store.episodes.format import EPISODE_TOPIC, METADATA_NAME, metadata_values
 
     path = Path(path)
     if not path.is_file():
@@ -50,27 +49,76 @@ def repair(path: str | Path, out: str | Path | None = None) -> str:
     out = Path(out) if out is not None else path.with_suffix(".repaired.mcap")
     if out.resolve() == path.resolve():
         raise UserError(f"--out must differ from the file being repaired ({path})")
+    if not out.parent.is_dir():
+        what = "is a file" if out.parent.exists() else "does not exist"
+        raise UserError(f"cannot write {out}: the folder {out.parent} {what}; choose another --out")
     records, complete = _salvage(path)
     schemas = {r.id: r for r in records if isinstance(r, Schema)}
     channels = {r.id: r for r in records if isinstance(r, Channel)}
     metadata = next((r.metadata for r in records if isinstance(r, Metadata) and r.name == METADATA_NAME), None)
-    if metadata is None or not channels:
-        raise UserError(
-            f"{path}: nothing to salvage (not even its header and metadata survived); re-run the evaluation"
-        )
+    if metadata is None:
+        what = "not even its header survived" if not records else "its metadata record did not survive"
+        raise UserError(f"{path}: nothing to salvage ({what}, and it names the run and split); re-run the "
+                        "evaluation with --force")
+    try:
+        metadata_values(metadata)
+    except ValueError as err:  # the salvaged file would be refused by every reader
+        raise UserError(f"{path}: its metadata is not what capcli writes ({err}); a salvaged copy would be "
+                        "refused too: re-run the evaluation with --force") from None
+    if not channels:  # channels are registered in the first chunk: the file was cut inside it
+        raise UserError(f"{path}: its header and metadata survived, but no complete chunk of episodes did (the "
+                        f"file is {path.stat().st_size:,} bytes, cut inside its first chunk); re-run the "
+                        "evaluation with --force")
     episode_channel = next((c.id for c in channels.values() if c.topic == EPISODE_TOPIC), None)
     messages = [r for r in records if isinstance(r, Message) and r.channel_id in channels]
-    summaries = [m for m in messages if m.channel_id == episode_channel]
+    summaries, unreadable = [], 0
+    for m in messages:
+        if m.channel_id == episode_channel:
+            if _time_range(m.data) is None:
+                unreadable += 1  # without its time range, its steps cannot be found: not salvageable
+            else:
+                summaries.append(m)
     if not summaries:
-        raise UserError(f"{path}: no complete episode survived; re-run the evaluation with --force")
+        why = f" ({unreadable} /episode summaries without a readable time range)" if unreadable else ""
+        raise UserError(f"{path}: its metadata survived, but no complete episode did{why}; re-run the "
+                        "evaluation with --force")
 
-    ranges = np.array(sorted((s["log_time_start"], s["log_time_end"]) for s in (json.loads(m.data) for m in summaries)))
+    ranges = np.array(sorted(_time_range(m.data) for m in summaries))  # type: ignore[type-var]
     others = [m for m in messages if m.channel_id != episode_channel]
     keep = _in_ranges(np.array([m.log_time for m in others], dtype=np.int64), ranges)
     steps = [m for m, k in zip(others, keep) if k]
 
     expected = metadata.get("num_episodes", "?")
     metadata = dict(metadata, repaired_from=str(path), num_episodes=str(len(summaries)))
+    try:
+        _write(out, metadata, schemas, channels, steps, summaries)
+    except OSError as err:
+        raise UserError(f"cannot write {out}: {err.strerror or err}; choose another --out (in a folder you can "
+                        "write)") from None
+    state = "was complete" if complete else "was truncated"
+    dropped = f"; dropped {unreadable} /episode summaries without a readable time range" if unreadable else ""
+    return (
+        f"{path} {state}: salvaged {len(summaries)} of {expected} episodes ({len(steps)} step/scene "
+        f"messages) into {out}{dropped}; to use it in place of the original: mv {out} {path}"
+    )
+
+
+def _time_range(data: bytes) -> tuple[int, int] | None:
+    """An /episode summary's (log_time_start, log_time_end), or None when it has no readable one."""
+    try:
+        summary = json.loads(data)
+        start, end = summary["log_time_start"], summary["log_time_end"]
+    except (ValueError, KeyError, TypeError):
+        return None
+    ok = all(isinstance(t, int) and not isinstance(t, bool) for t in (start, end)) and start <= end
+    return (start, end) if ok else None
+
+
+def _write(out: Path, metadata: dict, schemas: dict, channels: dict, steps: list, summaries: list) -> None:
+    from mcap.writer import CompressionType, Writer
+
+    from capcli.store.episodes.format import CHUNK_SIZE, METADATA_NAME
+
     with atomic_open(out, "wb") as f:
         writer = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         writer.start(profile="", library="capcli repair")
@@ -86,11 +134,6 @@ def repair(path: str | Path, out: str | Path | None = None) -> str:
         for m in summaries:
             writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
         writer.finish()
-    state = "was complete" if complete else "was truncated"
-    return (
-        f"{path} {state}: salvaged {len(summaries)} of {expected} episodes ({len(steps)} step/scene "
-        f"messages) into {out}; to use it in place of the original: mv {out} {path}"
-    )
 
 
 def _in_ranges(times: np.ndarray, ranges: np.ndarray) -> np.ndarray:
