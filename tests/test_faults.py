@@ -1170,3 +1170,22 @@ def test_store_repair_of_a_file_cut_at_10_percent_says_its_metadata_survived(sto
     assert "its header and metadata survived, but no complete chunk of episodes did" in text
     assert "not even" not in text
     no_traceback(result)
+
+
+# --- a refused lock names its holder (issue 18 §5) --------------------------------------------
+
+
+def test_train_force_names_the_evaluate_that_holds_the_run(store):
+    run = the_run(store)
+    run.lock_path.write_text("pid 999999 on a-long-dead-trainer")  # what the last trainer left in .lock
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_EVAL_LOCK, str(run.path), SPLIT], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        outcome = train_in_process(store, "force=true")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert outcome["status"] == "locked", outcome
+    assert f"being evaluated by pid {holder.pid} on {socket.gethostname()}" in outcome["error"]
+    assert f"`capcli evaluate --split {SPLIT}`" in outcome["error"] and "999999" not in outcome["error"]

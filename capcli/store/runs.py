@@ -14,6 +14,7 @@ import fcntl
 import json
 import os
 import re
+import socket
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -362,10 +363,28 @@ class RunDir:
             with hold_run_lock(self.lease_path if kind == "lease" else self.lock_path, kind):
                 yield
         except LeaseLockBusy as err:
+            if evaluator := self._evaluator():  # .lock still names the last trainer, long gone maybe
+                raise RunLockedError(f"run {self.name} is being evaluated by {evaluator}; wait for it to finish, "
+                                     "then run again") from None
             raise RunLockedError(
-                f"run {self.name} is being trained by {err.holder} (or read by `capcli evaluate`); wait for it to "
-                "finish (a killed process releases the lock by itself; another host's lease is taken over after 60 s)"
+                f"run {self.name} is being trained by {err.holder}; wait for it to finish (a killed process "
+                "releases the lock by itself; another host's lease is taken over after 60 s)"
             ) from None
+
+    def _evaluator(self) -> str:
+        """Who holds one of this run's split locks now ('' when nobody does), as its holder wrote it."""
+        for path in sorted(self.eval_dir.glob(".*.lock")) if self.eval_dir.is_dir() else []:
+            try:
+                f = open(path)
+            except OSError:
+                continue
+            with f:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    return f.read().strip() or f"`capcli evaluate` ({path.name})"
+                fcntl.flock(f, fcntl.LOCK_UN)
+        return ""
 
     def eval_lock_path(self, split: str) -> Path:
         return self.eval_dir / f".{split}.lock"
@@ -381,6 +400,9 @@ class RunDir:
                 fcntl.flock(split_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 raise RunLockedError(f"{self.name} split {split} is being evaluated by another process") from None
+            split_file.truncate(0)  # so a refused `train --force` can name who holds the run
+            split_file.write(f"pid {os.getpid()} on {socket.gethostname()} (`capcli evaluate --split {split}`)")
+            split_file.flush()
             with open(self.lock_path, "r" if self.lock_path.exists() else "a+") as run_file:
                 try:
                     fcntl.flock(run_file, fcntl.LOCK_SH | fcntl.LOCK_NB)
