@@ -183,8 +183,8 @@ def train(
             code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend)
     except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
         message = str(err) if str(err) else "interrupted; run the same command again to resume"
-        if isinstance(err, stopping.Terminated) and str(err) == "stopped by SIGTERM":
-            message = "stopped by SIGTERM before training started; run the same command again to resume"
+        if isinstance(err, stopping.Terminated) and str(err) in ("stopped by SIGTERM", "interrupted"):
+            message = f"{err} before training started; run the same command again to resume"
         typer.echo(message, err=True)
         raise typer.Exit(getattr(err, "exit_code", 130)) from None
     if code:
@@ -390,7 +390,7 @@ def report(
                          allow_partial=allow_partial, compare=parse_keys(compare) if compare is not None else ())
         except Exception:
             if stopping.received():  # an interrupt that a library turned into its own error
-                raise stopping.Terminated() from None
+                raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None
             raise
         with stopping.deferred():  # the swap is never cut in half
             _swap_in(building, target)

@@ -5,7 +5,9 @@ Every capcli command ends a SIGTERM the same way: one line on stderr, exit ``EXI
 
 - ``raising()`` (evaluate, report, and train until its jobs start): SIGTERM raises ``Terminated``, a
   ``KeyboardInterrupt``, so it takes every cleanup path Ctrl-C takes (a temporary episode file
-  removed, a half-built report folder dropped). Ctrl-C keeps Python's own ``KeyboardInterrupt``.
+  removed, a half-built report folder dropped). Ctrl-C raises it too (exit 130), so that ``received()``
+  knows it: a Ctrl-C landing inside a library can come out as the library's own error (matplotlib's
+  "Invalid bounding box"), which the command then still ends as an interrupt.
 - ``deferred(...)`` (a training job, and a sweep's parent while its jobs run): SIGTERM and Ctrl-C only
   record the request, and write ``write`` (the sweep's stop file) for jobs in other processes. The
   training loop asks ``requested()`` at every update boundary, writes a checkpoint there and stops
@@ -119,8 +121,8 @@ def _restore(previous: dict[int, object]) -> None:
 
 @contextmanager
 def raising() -> Iterator[None]:
-    """Inside: SIGTERM raises ``Terminated`` where the process is."""
-    previous = _install((signal.SIGTERM,))
+    """Inside: SIGTERM and Ctrl-C raise ``Terminated`` where the process is."""
+    previous = _install((signal.SIGTERM, signal.SIGINT))
     try:
         yield
     finally:

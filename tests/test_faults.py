@@ -1189,3 +1189,22 @@ def test_train_force_names_the_evaluate_that_holds_the_run(store):
     assert outcome["status"] == "locked", outcome
     assert f"being evaluated by pid {holder.pid} on {socket.gethostname()}" in outcome["error"]
     assert f"`capcli evaluate --split {SPLIT}`" in outcome["error"] and "999999" not in outcome["error"]
+
+
+# --- Ctrl-C during report (issue 18 §4) -------------------------------------------------------
+
+
+def test_ctrl_c_during_report_is_exit_130_and_one_line(store, tmp_path):
+    out = tmp_path / "report"
+    proc = subprocess.Popen([sys.executable, "-m", "capcli", "report", "--store", str(store), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    building = lambda: [p for p in tmp_path.glob(".report.building-*") if any(p.iterdir())]  # noqa: E731
+    _wait_for(lambda: bool(building()), proc, timeout=900, what="the report's first file")  # a loaded machine
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "Error" not in err, err  # ("ValueError: Invalid bounding box")
+    assert [line for line in err.splitlines() if "interrupted" in line] == [
+        "interrupted; no report was written (the --out folder is as it was); run the same command again"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]

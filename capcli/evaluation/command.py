@@ -308,7 +308,7 @@ def evaluate_store(options: EvalOptions) -> int:
                     outcome = Outcome(run.name, "failed", note=note)
                 except Exception as err:  # one broken run must not stop the others
                     if stopping.received():  # an interrupt that a library turned into its own error
-                        raise stopping.Terminated() from None
+                        raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None
                     say(f"FAILED {run.name}: {type(err).__name__}: {err}")
                     outcome = Outcome(run.name, "failed", note=f"{type(err).__name__}: {err}")
                 outcomes.append(outcome)
