@@ -159,8 +159,9 @@ class RunDir:
 
     @property
     def root(self) -> Path:
-        """The store root this run folder sits in (``STORE`` of ``STORE/<experiment>/<env>/<arch>/seed_<k>``)."""
-        return self.path.parents[3]
+        """The store root this run folder sits in (``STORE`` of ``STORE/<experiment>/<env>/<arch>/[<setting>/]
+        seed_<k>``)."""
+        return self.path.parents[3 + self._depth]
 
     def link_problem(self) -> str:
         """'' when every path of this run that capcli may write or delete is a real file or folder inside the
@@ -169,7 +170,7 @@ class RunDir:
         A link anywhere below the root can take a write or a ``--force`` delete outside the store (a run
         folder linked elsewhere), or let old files survive a retrain (``checkpoints/`` or ``eval/`` linked to
         the previous run's), so commands leave such a run alone. ``os.walk`` never follows links."""
-        candidates = [self.path.parents[2], self.path.parents[1], self.path.parent, self.path]
+        candidates = [*reversed(self.path.parents[:3 + self._depth]), self.path]  # experiment/ down to the run
         for path in candidates:
             if path.is_symlink():
                 return self._link_message(path)
