@@ -910,6 +910,17 @@ def test_report_refuses_a_linked_default_folder(store, tmp_path):
     assert not list(elsewhere.iterdir())
 
 
+
+def test_a_sweep_settings_run_is_checked_up_to_its_experiment_folder(tmp_path):
+    """STORE/<experiment>/<env>/<arch>/<setting>/seed_k sits a level deeper than a plain run."""
+    root, outside = tmp_path / "store", tmp_path / "outside"
+    (outside / "hsn" / "ca_mlp" / "algo.ent_coef=0.05" / "seed_0").mkdir(parents=True)
+    root.mkdir()
+    (root / "e").symlink_to(outside, target_is_directory=True)
+    run = RunDir.of(root, "e", "hsn", "ca_mlp", 0, "algo.ent_coef=0.05")
+    assert run.root == root
+    assert run.link_problem().startswith(f"{root / 'e'} is a symbolic link (to {outside})")
+
 # --- stored YAML and broken configs: one message, never a hang (issue 18 §5) ------------------
 
 
