@@ -37,6 +37,7 @@ from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
 from capcli.store.episodes import concat_episode_tables, read_episode_table, read_metadata
 from capcli.store.identity import episode_file_problem
 from capcli.store.runs import RETURN_KEY, STEP_KEY, CorruptRunError, RunDir, episode_key, find_runs
+from capcli.store.training_log import read_training_log
 
 log = logging.getLogger("capcli.report")
 
@@ -208,12 +209,15 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             data.notes.append(f"{run.name}: no training log (train/progress.csv)")
             continue
         try:
-            curve = pd.read_csv(path, usecols=lambda c: c in columns)
+            curve, cut = read_training_log(path, usecols=lambda c: c in columns)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
             message = f"skipped unreadable training log {path}: {err}"
             log.warning(message)
             data.warnings.append(message)
             continue
+        if cut:
+            log.warning(cut)
+            data.warnings.append(cut)
         if STEP_KEY not in curve.columns or RETURN_KEY not in curve.columns:
             data.notes.append(f"{path} has no {STEP_KEY!r} / {RETURN_KEY!r} columns: no training curve")
             continue
@@ -250,19 +254,14 @@ def _read_setups(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
 
 def read_config(run: RunDir) -> tuple[dict | None, str]:
     """(the run's config, '') or (None, what is wrong with its config.yaml)."""
-    path = run.config_path
-    if not path.exists():
+    from capcli.store.stored_yaml import StoredYamlError
+
+    if not run.config_path.exists():
         return None, "has no config.yaml"
     try:
         config = run.config()
-    except (OSError, UnicodeDecodeError) as err:
-        return None, f"its config.yaml cannot be read ({getattr(err, 'strerror', None) or err})"
-    except Exception as err:  # OmegaConf/YAML parse errors of every kind: the file is not a config
-        return None, f"its config.yaml is not valid YAML ({type(err).__name__}: {str(err).splitlines()[0][:120]})"
-    if not isinstance(config, dict):
-        return None, f"its config.yaml holds a {type(config).__name__}, not a mapping of settings"
-    if not config:
-        return None, "its config.yaml is empty"
+    except StoredYamlError as err:
+        return None, f"its config.yaml {err.problem}"
     if not any(isinstance(config.get(group), dict) for group in SETUP_GROUPS):
         return None, "its config.yaml has none of the env, arch and algo settings"
     return config, ""

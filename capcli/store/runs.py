@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
 import re
+import socket
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -88,6 +90,10 @@ class CorruptRunError(UserError):
     """run.json exists but cannot be read."""
 
 
+class OutsideStoreError(UserError):
+    """A path capcli would write or delete is a symbolic link, so it may resolve outside the store."""
+
+
 PROGRESS_CSV = "progress.csv"
 """The training log in ``train/`` (SB3's CSV writer), one row per logged update."""
 STEP_KEY = "time/total_timesteps"
@@ -150,6 +156,45 @@ class RunDir:
     def name(self) -> str:
         setting = f"{self.setting}/" if self.setting else ""
         return f"{self.experiment}/{self.env}/{self.arch}/{setting}seed_{self.seed}"
+
+    @property
+    def root(self) -> Path:
+        """The store root this run folder sits in (``STORE`` of ``STORE/<experiment>/<env>/<arch>/[<setting>/]
+        seed_<k>``)."""
+        return self.path.parents[3 + self._depth]
+
+    def link_problem(self) -> str:
+        """'' when every path of this run that capcli may write or delete is a real file or folder inside the
+        store (the root itself may be a link), else the first symbolic link, where it points, and what to do.
+
+        A link anywhere below the root can take a write or a ``--force`` delete outside the store (a run
+        folder linked elsewhere), or let old files survive a retrain (``checkpoints/`` or ``eval/`` linked to
+        the previous run's), so commands leave such a run alone. ``os.walk`` never follows links."""
+        candidates = [*reversed(self.path.parents[:3 + self._depth]), self.path]  # experiment/ down to the run
+        for path in candidates:
+            if path.is_symlink():
+                return self._link_message(path)
+        if not self.path.is_dir():
+            return ""
+        for folder, dirs, files in os.walk(self.path):
+            for name in sorted(dirs + files):
+                if (Path(folder) / name).is_symlink():
+                    return self._link_message(Path(folder) / name)
+        return ""
+
+    def _link_message(self, path: Path) -> str:
+        try:
+            target = os.readlink(path)
+        except OSError:
+            target = "?"
+        return (f"{path} is a symbolic link (to {target}): capcli writes and deletes only real files and folders "
+                f"inside the store {self.root}, so it leaves run {self.name} alone; replace the link with a copy "
+                "of what it points to (or remove it), then run the command again")
+
+    def check_no_links(self) -> None:
+        """Raise ``OutsideStoreError`` (the message of ``link_problem``) when the run has a link in it."""
+        if problem := self.link_problem():
+            raise OutsideStoreError(problem)
 
     # --- files -----------------------------------------------------------------------
     @property
@@ -261,10 +306,18 @@ class RunDir:
 
     def config(self) -> dict[str, Any]:
         """The config of this run as a nested dict, as stored (stored resolved; an interpolation such as
-        ``${oc.env:...}`` in a folder from elsewhere stays text and never reads this process's environment)."""
-        from omegaconf import OmegaConf
+        ``${oc.env:...}`` in a folder from elsewhere stays text and never reads this process's environment).
 
-        return OmegaConf.to_container(OmegaConf.load(self.config_path), resolve=False)  # type: ignore[return-value]
+        ``StoredYamlError`` (a ``UserError`` naming config.yaml) when it cannot be read, is empty, too large, an
+        alias bomb, not a mapping, or holds a value of the wrong type for a key the schema knows."""
+        from capcli.orchestration.schema import config_type_problem
+        from capcli.store.stored_yaml import StoredYamlError, load_mapping
+
+        fix = f"retrain run {self.name} with `capcli train --force` (it writes a new config.yaml)"
+        config = load_mapping(self.config_path, fix)
+        if problem := config_type_problem(config):
+            raise StoredYamlError(self.config_path, f"has a value of the wrong type: {problem}", fix)
+        return config
 
     # --- lock ------------------------------------------------------------------------
     @property
@@ -311,10 +364,28 @@ class RunDir:
             with hold_run_lock(self.lease_path if kind == "lease" else self.lock_path, kind):
                 yield
         except LeaseLockBusy as err:
+            if evaluator := self._evaluator():  # .lock still names the last trainer, long gone maybe
+                raise RunLockedError(f"run {self.name} is being evaluated by {evaluator}; wait for it to finish, "
+                                     "then run again") from None
             raise RunLockedError(
-                f"run {self.name} is being trained by {err.holder} (or read by `capcli evaluate`); wait for it to "
-                "finish (a killed process releases the lock by itself; another host's lease is taken over after 60 s)"
+                f"run {self.name} is being trained by {err.holder}; wait for it to finish (a killed process "
+                "releases the lock by itself; another host's lease is taken over after 60 s)"
             ) from None
+
+    def _evaluator(self) -> str:
+        """Who holds one of this run's split locks now ('' when nobody does), as its holder wrote it."""
+        for path in sorted(self.eval_dir.glob(".*.lock")) if self.eval_dir.is_dir() else []:
+            try:
+                f = open(path)
+            except OSError:
+                continue
+            with f:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    return f.read().strip() or f"`capcli evaluate` ({path.name})"
+                fcntl.flock(f, fcntl.LOCK_UN)
+        return ""
 
     def eval_lock_path(self, split: str) -> Path:
         return self.eval_dir / f".{split}.lock"
@@ -330,6 +401,9 @@ class RunDir:
                 fcntl.flock(split_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 raise RunLockedError(f"{self.name} split {split} is being evaluated by another process") from None
+            split_file.truncate(0)  # so a refused `train --force` can name who holds the run
+            split_file.write(f"pid {os.getpid()} on {socket.gethostname()} (`capcli evaluate --split {split}`)")
+            split_file.flush()
             with open(self.lock_path, "r" if self.lock_path.exists() else "a+") as run_file:
                 try:
                     fcntl.flock(run_file, fcntl.LOCK_SH | fcntl.LOCK_NB)
