@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional
 
-from capcli.store.runs import check_name
+from capcli.names import check_name
 from capcli.study import NUM_TRAINING_TEAMS, PAPER_TOTAL_STEPS, TRAINING_TEAM_SIZE, TRAINING_TEAM_SIZES
 
 ENV_VARIANTS = {"hsn": ("paper", "reference"), "hmt": ("paper", "reference", "per_unit")}

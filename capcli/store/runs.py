@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from capcli.errors import UserError
+from capcli.names import SAFE_NAME, check_name  # noqa: F401 (re-exported: the store's naming rule)
 from capcli.store.atomic import atomic_write_json, atomic_write_text
 
 STATUSES = ("running", "interrupted", "done", "failed", "corrupt", "missing")
@@ -35,10 +36,6 @@ _RECORD_TYPES: dict[str, tuple[type, ...]] = {
     "error": (str,), "traceback": (str,), "pid": (int,), "resumed": (bool,), "started": (str,),
     "finished": (str,), "updated": (str,),
 }
-
-SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
-"""Names that become folders of the store: letters, digits, ``_ . -``; no separators, no ``..``, no leading dot."""
-
 
 SETTING_VALUE = re.compile(r"[A-Za-z0-9_.+-]{1,40}")
 """Values spelled out in a setting's folder name; any other value (or too long a name) gives a digest."""
@@ -71,15 +68,6 @@ def _spelled(value: Any) -> str:
 
 def is_setting_name(part: str) -> bool:
     return "=" in part and "/" not in part and not part.startswith(".") and ".." not in part
-
-
-def check_name(key: str, value: object) -> None:
-    """Raise ``ValueError`` unless ``value`` is safe as one path part of the store (``key`` names it)."""
-    if not isinstance(value, str) or not SAFE_NAME.fullmatch(value) or ".." in value:
-        raise ValueError(
-            f"{key}={value!r} cannot name a store folder: use letters, digits and _ . - only "
-            "(no '/', no '..', not starting with '.')"
-        )
 
 
 class RunLockedError(UserError):
