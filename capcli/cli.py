@@ -113,7 +113,7 @@ TRAIN_KEYS = ("seed", "device", "torch_threads", "env.team_size", "env.comm_radi
 def _train_epilog() -> str:
     """The config groups with their options, and the most used keys with their defaults (read when shown)."""
     from capcli.orchestration.config import GROUPS, group_options
-    from capcli.orchestration.schema import TrainConfig
+    from capcli.schema import TrainConfig
 
     def default(key: str) -> str:
         node: object = TrainConfig()
@@ -127,7 +127,7 @@ def _train_epilog() -> str:
         f"[b]Config groups[/b] (capcli's conf/; add your own options with --config-dir DIR):\n{groups}"
         f"\n\n[b]Most used keys[/b] (defaults): {keys}, store.root=runs (or --store)."
         "\n\nLaunchers: hydra/launcher=joblib hydra.launcher.n_jobs=2, submitit_local, submitit_slurm."
-        " Every key and its type: capcli/orchestration/schema.py; the composed result: --cfg job."
+        " Every key and its type: capcli/schema.py; the composed result: --cfg job."
     )
 
 

@@ -20,6 +20,17 @@ FPS = 8
 DPI = {".png": 110, ".gif": 72}
 
 
+def _register_plugins(run: Any) -> None:
+    """A plugin's env draws with its own scene: register what the run's run.json records (a file beside a
+    config folder); an installed plugin is found by name. One that is gone draws generically."""
+    from capcli import registry
+
+    try:
+        registry.load_recorded(run.read_run_json())
+    except UserError:
+        pass
+
+
 def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
     from capcli.store.atomic import publish
     from capcli.store.episodes import iter_steps, read_metadata, read_summaries
@@ -33,6 +44,7 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
             f"{run.path} does not exist; give a run folder STORE/<experiment>/<env>/<arch>/seed_<k> "
             "(`capcli runs` lists them)"
         )
+    _register_plugins(run)
     path = run.eval_path(split)
     if not path.is_file():
         held = sorted(p.stem for p in run.eval_dir.glob("*.mcap")) if run.eval_dir.is_dir() else []
@@ -68,7 +80,7 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
         raise UserError(f"cannot write {out}: {err.strerror or err} (in {err.filename or out.parent}); choose "
                         "another --out") from None
     try:
-        draw(meta.get("env", "hsn"), meta.get("world"), frames, title, Path(tmp), animate=out.suffix.lower() == ".gif")
+        draw(meta.get("env", ""), meta.get("world"), frames, title, Path(tmp), animate=out.suffix.lower() == ".gif")
         publish(Path(tmp), out)
     except OSError as err:
         raise UserError(f"cannot write {out}: {err.strerror or err}; choose another --out") from None
@@ -143,7 +155,7 @@ def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
 
-    from capcli.store.episodes.scene import ZONE_COLOURS, robot_colour, world_for
+    from capcli.store.episodes.scene import ZONE_COLOURS, robot_colour, scene_of, world_for
 
     world = world_for(env, world)
     x0, x1, y0, y1 = world["arena"]
@@ -165,13 +177,15 @@ def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out
     starts = ax.scatter(frames.positions[0, :, 0], frames.positions[0, :, 1], s=18, marker="x", c=palette, zorder=3)
     starts.set_label("start")
     discs = []
-    if env == "hsn":
+    scene = scene_of(env)
+    if scene.disc_capability is not None:
         for i in range(n):
-            disc = Circle((0, 0), float(frames.capabilities[i, 0]), color=palette[i], alpha=0.15, lw=1)
+            radius = float(frames.capabilities[i, scene.disc_capability])
+            disc = Circle((0, 0), radius, color=palette[i], alpha=0.15, lw=1)
             ax.add_patch(disc)
             discs.append(disc)
     robots = ax.scatter(np.zeros(n), np.zeros(n), s=140, edgecolors=palette, linewidths=2, zorder=4)
-    labels = [ax.annotate(_robot_label(env, i, frames.capabilities[i]), (0, 0), xytext=(6, 6),
+    labels = [ax.annotate(_robot_label(scene, i, frames.capabilities[i]), (0, 0), xytext=(6, 6),
                           textcoords="offset points", fontsize=7) for i in range(n)]
     step_text = ax.text(x0, y0 - 0.12, "", fontsize=8)
 
@@ -183,8 +197,9 @@ def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out
         for disc, centre in zip(discs, xy):
             disc.center = tuple(centre)
         robots.set_offsets(xy)
-        robots.set_facecolors([_fill(env, palette[i], load, robot_colour) for i, load in enumerate(frames.loads[t])])
-        step_text.set_text(f"step {t}/{frames.num_steps}" + (_load_key() if env == "hmt" else ""))
+        robots.set_facecolors([_fill(env, scene, palette[i], load, robot_colour)
+                               for i, load in enumerate(frames.loads[t])])
+        step_text.set_text(f"step {t}/{frames.num_steps}" + (_load_key() if scene.load_colours else ""))
         return [*trails, *discs, robots, *labels, step_text]
 
     if animate:
@@ -216,15 +231,18 @@ def _save_gif(fig: Any, moving: list[Any], show: Any, count: int, out: Path) -> 
     frames[0].save(out, format="GIF", save_all=True, append_images=frames[1:], duration=round(1000 / FPS), loop=0)
 
 
-def _robot_label(env: str, i: int, capability: np.ndarray) -> str:
-    if env == "hmt":
-        return f"{i} (L {capability[0]:.2f}, C {capability[1]:.2f})"
-    return f"{i} (r {capability[0]:.2f})"
+def _robot_label(scene: Any, i: int, capability: np.ndarray) -> str:
+    """``i (r 0.25)`` (HSN), ``i (L 0.10, C 0.90)`` (HMT): the id and the capability, named by the env's scene
+    (a plugin's env without names: the values alone)."""
+    names = scene.label_names
+    values = [f"{names[k]} {v:.2f}" if k < len(names) else f"{v:.2f}" for k, v in enumerate(capability)]
+    return f"{i} ({', '.join(values)})"
 
 
-def _fill(env: str, own: str, load: np.ndarray, robot_colour: Any) -> Any:
-    """HSN robots in their own colour; HMT robots filled with what they carry (white: nothing)."""
-    if env != "hmt":
+def _fill(env: str, scene: Any, own: str, load: np.ndarray, robot_colour: Any) -> Any:
+    """Robots in their own colour; an env whose scene colours loads (HMT) fills them with what they carry
+    (white: nothing)."""
+    if not scene.load_colours:
         return own
     return robot_colour(env, load) if load.size and load.max() > 0 else "white"
 

@@ -1,26 +1,32 @@
-"""The study's vocabulary: envs, architectures, splits, team sizes, episode lengths, capability dims.
+"""The study's vocabulary: capcli's own envs and architectures, splits, team sizes, episode lengths, capability
+dims, as read from their specs in ``capcli.registry`` (so each fact is written once, in its spec).
 
-Torch-free and import-free on purpose: the envs, the policies, evaluation, the teams module,
-the report and its synthetic data all read these facts from here, so each is written once.
+Torch-free: the envs, the policies, evaluation, the teams module, the report and its synthetic data read
+these. The tuples hold capcli's own (built-in) envs and archs; a plugin's are found through the registry
+(``uses_ids`` and ``applies`` answer for those too). The paper's claims name the paper's archs and envs
+themselves (``capcli.report.claims``).
 """
 
 from __future__ import annotations
 
-ENVS: tuple[str, ...] = ("hsn", "hmt")
+from capcli import registry
+from capcli.specs import SPLITS
+
+ENVS: tuple[str, ...] = registry.builtin_env_names()
 """Heterogeneous sensor network, heterogeneous material transport."""
-EPISODE_STEPS: dict[str, int] = {"hsn": 81, "hmt": 100}
+EPISODE_STEPS: dict[str, int] = {s.name: s.episode_steps for s in registry.BUILTIN_ENVS}
 """Decision steps per episode (the time limit)."""
-CAP_DIMS: dict[str, int] = {"hsn": 1, "hmt": 2}
+CAP_DIMS: dict[str, int] = {s.name: s.cap_dim for s in registry.BUILTIN_ENVS}
 """Capability dims per robot: HSN sensing radius; HMT (lumber, concrete) capacity."""
-PAPER_TOTAL_STEPS: dict[str, int] = {"hsn": 20_000_000, "hmt": 40_000_000}
+PAPER_TOTAL_STEPS: dict[str, int] = {s.name: s.paper_total_steps for s in registry.BUILTIN_ENVS
+                                     if s.paper_total_steps}
 """The paper's training budget per run, in env steps: what a report's budget share is measured against."""
 
-ARCHS: tuple[str, ...] = ("id_mlp", "id_gnn", "ca_mlp", "ca_gnn", "ca_cc_gnn")
+ARCHS: tuple[str, ...] = registry.builtin_arch_names()
 """Architectures in the study's order (ID baselines first)."""
-ID_ARCHS: tuple[str, ...] = ("id_mlp", "id_gnn")
+ID_ARCHS: tuple[str, ...] = tuple(s.name for s in registry.BUILTIN_ARCHS if s.uses_ids)
 """Architectures that carry a pool ID instead of a capability: they cannot act for new robots."""
 
-SPLITS: tuple[str, ...] = ("train", "new-teams", "new-robots", "large-teams")
 TEAM_SIZES: dict[str, tuple[int, ...]] = {
     "train": (4,),
     "new-teams": (3, 4, 5),
@@ -40,11 +46,20 @@ MIN_EVAL_TEAM_SIZE: dict[str, tuple[int, str]] = {
 }
 """Per env, the smallest team its metrics mean anything for, and why (envs not listed: 1)."""
 
+__all__ = ["ARCHS", "CAP_DIMS", "ENVS", "EPISODE_STEPS", "ID_ARCHS", "NUM_TRAINING_TEAMS", "PAPER_TOTAL_STEPS",
+           "SPLITS", "TEAM_SIZES", "TRAINING_TEAM_SIZE", "applies", "uses_ids"]
+
 
 def uses_ids(arch: str) -> bool:
-    return arch in ID_ARCHS
+    """Whether ``arch`` (capcli's or a plugin's) reads pool ids; False for a name the registry does not know."""
+    spec = registry.find_arch(arch)
+    return spec is not None and spec.uses_ids
 
 
 def applies(env: str, split: str, arch: str) -> bool:
-    """ID architectures have no ID for a robot never seen in training, so they skip new-robots."""
+    """Whether ``split`` applies to (``env``, ``arch``): ID architectures have no ID for a robot never seen in
+    training, so they skip new-robots; an env may leave splits out (``EnvSpec.splits``)."""
+    spec = registry.find_env(env)
+    if spec is not None and split not in spec.splits:
+        return False
     return not (split == "new-robots" and uses_ids(arch))

@@ -1,5 +1,5 @@
 # capcli's primary config. Groups: env, arch, algo, experiment. Validated against
-# capcli.orchestration.schema.TrainConfig (a typo or a wrong type fails at composition).
+# capcli.schema.TrainConfig (a typo or a wrong type fails at composition).
 # Defaults live in those dataclasses; a group option's YAML holds only what it changes.
 # The CLI always sets hydra.run.dir and hydra.sweep.dir (under STORE/.hydra/).
 defaults:

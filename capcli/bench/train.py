@@ -21,11 +21,11 @@ import torch
 from capcli.envs.api import Team
 from capcli.errors import UserError
 from capcli.orchestration.config import compose
-from capcli.orchestration.schema import AlgoConfig
 from capcli.policies import ARCHS
 from capcli.ppo import Parts, build_parts, update
 from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, value_loss
 from capcli.ppo.rollout import EpisodeStats, Rollout, collect
+from capcli.schema import AlgoConfig
 
 
 @dataclass

@@ -1,14 +1,14 @@
-"""Batched simulators: HSN (sensor network) and HMT (material transport).
+"""Batched simulators: HSN (sensor network) and HMT (material transport), and any plugin's env.
 
-``make_env`` is the one entry point; ``api`` holds the contract (``Team``, ``StepResult``,
-``Env``), ``teams`` the paper's pools and the evaluation splits.
+``make_env`` is the one entry point (it builds the env class of the name's spec in ``capcli.registry``);
+``api`` holds the contract (``Team``, ``StepResult``, ``Env``), ``teams`` the pools and the evaluation splits.
 """
 
 from __future__ import annotations
 
 import torch
 
-from capcli import study
+from capcli import registry, study
 from capcli.envs._base import OPTIONS, VARIANTS, check_options
 from capcli.envs.api import NUM_ACTIONS, POOL_SIZE, Env, StepResult, Team
 from capcli.envs.hmt import HMTEnv
@@ -16,7 +16,6 @@ from capcli.envs.hsn import HSNEnv
 from capcli.envs.teams import DEFAULT_SIZES, SPLITS, TeamResampler, pool, sample_split, training_teams
 
 ENV_NAMES = study.ENVS
-_CLASSES = {"hsn": HSNEnv, "hmt": HMTEnv}
 
 
 def make_env(
@@ -38,10 +37,11 @@ def make_env(
     ``env_offset: int = 0`` (env b draws its random starts as env ``env_offset + b``: a B=1
     env with ``env_offset=b`` replays env b of a bigger batch).
     """
-    if name not in _CLASSES:
-        raise ValueError(f"unknown env {name!r}; expected one of {list(ENV_NAMES)}")
+    from capcli.specs import resolve
+
+    spec = registry.get_env(name)  # ValueError naming the known envs
     check_options(name, options)
-    return _CLASSES[name](num_envs, team_size, variant=variant, seed=seed, device=device, **options)
+    return resolve(spec.env_class)(num_envs, team_size, variant=variant, seed=seed, device=device, **options)
 
 
 __all__ = [

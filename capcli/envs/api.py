@@ -12,11 +12,9 @@ from typing import Protocol
 
 import torch
 
-NUM_ACTIONS = 5
-"""0 stop, 1 -x, 2 +x, 3 -y, 4 +y."""
+from capcli.specs import NUM_ACTIONS, POOL_SIZE
 
-POOL_SIZE = 20
-"""Robots in each env's training pool; ID baselines one-hot a pool id of this size."""
+__all__ = ["NUM_ACTIONS", "POOL_SIZE", "Env", "StepResult", "Team"]
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """Each env's columns of an evaluation episode summary (the ``/episode`` topic), from its per-step metrics.
 
-Field names are the ones the report reads (``capcli.report.spec.METRICS`` and ``BY_STEP``).
+An env spec names its function (``EnvSpec.summary``); HSN's and HMT's are here. Field names are the ones the
+report reads (the spec's ``metrics`` and ``by_step``).
 Series are time-major ``(T, B)``; entries at ``t >= length[b]`` are not env b's and are masked.
 """
 
@@ -61,12 +62,17 @@ def hmt_columns(m: dict[str, torch.Tensor], length: torch.Tensor, alive: torch.T
 
 
 SUMMARY_COLUMNS: dict[str, Callable[..., dict[str, list]]] = {"hsn": hsn_columns, "hmt": hmt_columns}
+"""capcli's own envs' (the registry's specs name the same functions)."""
 
 
 def summary_columns(env_name: str, metrics: dict[str, torch.Tensor], length: torch.Tensor, terminated: torch.Tensor,
                     quotas: torch.Tensor | None, max_steps: int) -> dict[str, Any]:
-    """The env's own columns, one list entry per episode of the batch."""
-    if env_name not in SUMMARY_COLUMNS:
-        raise ValueError(f"no episode summary for env {env_name!r}; expected hsn or hmt")
+    """The env's own columns, one list entry per episode of the batch ({} for an env whose spec has none)."""
+    from capcli import registry
+    from capcli.specs import resolve
+
+    columns = resolve(registry.get_env(env_name).summary)  # ValueError for an env the registry does not know
+    if columns is None or not metrics:
+        return {}
     alive = (torch.arange(next(iter(metrics.values())).shape[0]).unsqueeze(1) < length).float()
-    return SUMMARY_COLUMNS[env_name](metrics, length, alive, terminated, quotas, max_steps)
+    return columns(metrics, length, alive, terminated, quotas, max_steps)

@@ -1,4 +1,7 @@
-"""The paper's training pools, the evaluation splits, and the training-team resampler.
+"""The training pools, the evaluation splits, and the training-team resampler, for every env of the registry.
+
+Each env's pool and new-robot sampler are in its spec (``EnvSpec.pool``, ``EnvSpec.new_robots``); the
+paper's two are defined here.
 
 Pool robot ``4 k + j`` is robot j of training team k + 1 in the paper's tables
 (``tab:hsn_training_teams``, ``tab:hmt_training_teams``; the HMT table lists
@@ -11,11 +14,14 @@ differs (library versions included), and the first k of n teams do not depend on
 
 from __future__ import annotations
 
+import zlib
+
 import torch
 
-from capcli import study
+from capcli import registry, study
 from capcli.envs import _rng
 from capcli.envs.api import POOL_SIZE, Team
+from capcli.specs import resolve
 
 _HSN_TEAMS = (
     (0.2191, 0.2946, 0.2608, 0.3668),
@@ -32,52 +38,84 @@ _HMT_TEAMS_CONCRETE_LUMBER = (
     ((0.6, 0.4), (0.3, 0.7), (0.7, 0.3), (0.0, 1.0)),
 )
 
-POOLS: dict[str, torch.Tensor] = {
-    "hsn": torch.tensor(_HSN_TEAMS, dtype=torch.float32).reshape(POOL_SIZE, 1),
-    "hmt": torch.tensor(_HMT_TEAMS_CONCRETE_LUMBER, dtype=torch.float32).reshape(POOL_SIZE, 2).flip(-1),
-}
-"""Capabilities of the 20 pool robots ``(20, C)``, row = pool id."""
+HSN_POOL = torch.tensor(_HSN_TEAMS, dtype=torch.float32).reshape(POOL_SIZE, 1)
+HMT_POOL = torch.tensor(_HMT_TEAMS_CONCRETE_LUMBER, dtype=torch.float32).reshape(POOL_SIZE, 2).flip(-1)
+
+
+def hsn_new_robots(u: torch.Tensor) -> torch.Tensor:
+    """HSN's new robots: sensing radius ~ U(0.2, 0.6)."""
+    return (0.2 + 0.4 * u).unsqueeze(-1)
+
+
+def hmt_new_robots(u: torch.Tensor) -> torch.Tensor:
+    """HMT's new robots: lumber ~ U(0, 1), concrete = 1 - lumber."""
+    return torch.stack([u, 1.0 - u], dim=-1)
+
+
+POOLS: dict[str, torch.Tensor] = {"hsn": HSN_POOL, "hmt": HMT_POOL}
+"""Capabilities of the 20 pool robots ``(20, C)``, row = pool id, of capcli's envs (``pool_capabilities``
+answers for every env)."""
 
 NUM_TRAINING_TEAMS = study.NUM_TRAINING_TEAMS
 TRAINING_TEAM_SIZE = study.TRAINING_TEAM_SIZE
 TRAINING_TEAM_SIZES = study.TRAINING_TEAM_SIZES  # what env.team_size is checked against at composition
 SPLITS = study.SPLITS
 DEFAULT_SIZES: dict[str, tuple[int, ...]] = study.TEAM_SIZES
-NEW_ROBOT_RANGES = {"hsn": "radius ~ U(0.2, 0.6)", "hmt": "lumber ~ U(0, 1), concrete = 1 - lumber"}
+NEW_ROBOT_RANGES = {s.name: s.new_robots_text for s in registry.BUILTIN_ENVS}
 
 
 def _env_name(env: object) -> str:
     name = env if isinstance(env, str) else getattr(env, "name", None)
-    if name not in POOLS:
-        raise ValueError(f"unknown env {name!r}; expected one of {sorted(POOLS)}")
+    if not isinstance(name, str) or registry.find_env(name) is None:
+        raise ValueError(f"unknown env {name!r}; expected one of {sorted(registry.envs(installed=False))}")
     return name
+
+
+def pool_capabilities(env: object) -> torch.Tensor:
+    """Capabilities of the env's 20 pool robots ``(20, C)`` float32, from its spec (checked)."""
+    name = _env_name(env)
+    if name in POOLS:
+        return POOLS[name]
+    spec = registry.get_env(name)
+    value = resolve(spec.pool)
+    caps = torch.as_tensor(value() if callable(value) else value, dtype=torch.float32)
+    if tuple(caps.shape) != (POOL_SIZE, spec.cap_dim):
+        raise ValueError(f"env {name!r}: its pool must be {POOL_SIZE} robots x {spec.cap_dim} capabilities, "
+                         f"got shape {tuple(caps.shape)}")
+    return caps
 
 
 def pool(env: object) -> Team:
     """The 20 pool robots as one team: capabilities ``(1, 20, C)``, ids ``(1, 20)`` = 0..19."""
-    caps = POOLS[_env_name(env)]
+    caps = pool_capabilities(env)
     return Team(caps.unsqueeze(0).clone(), torch.arange(POOL_SIZE).unsqueeze(0))
 
 
 def training_teams(env: object) -> Team:
-    """The paper's 5 training teams of 4: capabilities ``(5, 4, C)``, ids = pool ids."""
-    caps = POOLS[_env_name(env)]
+    """The 5 training teams of 4: capabilities ``(5, 4, C)``, ids = pool ids."""
+    caps = pool_capabilities(env)
     ids = torch.arange(POOL_SIZE).view(NUM_TRAINING_TEAMS, TRAINING_TEAM_SIZE)
     return Team(caps[ids].clone(), ids)
 
 
+def _env_stream(env: str) -> int:
+    """The split streams' env index: capcli's envs in sorted order (as every split drawn so far), a plugin's
+    from a hash of its name (past capcli's, so it never shares their draws)."""
+    own = sorted(POOLS)
+    return own.index(env) if env in own else 100 + zlib.crc32(env.encode()) % 100_000
+
+
 def _split_uniform(env: str, split: str, team_size: int, n_teams: int, seed: int) -> torch.Tensor:
     """``(n_teams, team_size)`` uniforms in [0, 1); row k depends on (seed, env, split, size, k) only."""
-    stream = 1000 + 10 * sorted(POOLS).index(env) + SPLITS.index(split)
+    stream = 1000 + 10 * _env_stream(env) + SPLITS.index(split)
     keys = _rng.episode_keys(int(seed), torch.arange(n_teams), torch.full((n_teams,), team_size), stream)
     return _rng.uniform(keys, team_size)
 
 
 def new_robots(env: object, u: torch.Tensor) -> torch.Tensor:
-    """Capabilities ``(*u.shape, C)`` of new robots from uniforms ``u`` in [0, 1) (the paper's distributions)."""
-    if _env_name(env) == "hsn":
-        return (0.2 + 0.4 * u).unsqueeze(-1)
-    return torch.stack([u, 1.0 - u], dim=-1)
+    """Capabilities ``(*u.shape, C)`` of new robots from uniforms ``u`` in [0, 1) (the env spec's sampler)."""
+    caps = resolve(registry.get_env(_env_name(env)).new_robots)(u)
+    return caps
 
 
 def sample_split(env: object, split: str, team_size: int, n_teams: int, seed: int) -> Team:
@@ -86,8 +124,8 @@ def sample_split(env: object, split: str, team_size: int, n_teams: int, seed: in
     - ``train``: the 5 training teams, repeated in order to make ``n_teams`` (size 4 only).
     - ``new-teams`` / ``large-teams``: robots drawn uniformly from the pool with replacement;
       ids are the pool ids (two draws of one robot are two robots with equal capabilities).
-    - ``new-robots``: new capabilities (hsn radius ~ U(0.2, 0.6); hmt lumber ~ U(0, 1),
-      concrete = 1 - lumber), ids -1.
+    - ``new-robots``: new capabilities from the env spec's sampler (hsn radius ~ U(0.2, 0.6); hmt
+      lumber ~ U(0, 1), concrete = 1 - lumber), ids -1.
     """
     name = _env_name(env)
     if split not in SPLITS:
@@ -105,7 +143,7 @@ def sample_split(env: object, split: str, team_size: int, n_teams: int, seed: in
     if split == "new-robots":
         return Team(new_robots(name, u), torch.full((n_teams, team_size), -1, dtype=torch.long))
     ids = (u * POOL_SIZE).long().clamp_max(POOL_SIZE - 1)
-    return Team(POOLS[name][ids], ids)
+    return Team(pool_capabilities(name)[ids], ids)
 
 
 class TeamResampler:

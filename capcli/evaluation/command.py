@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from capcli import stopping, study
+from capcli import registry, stopping, study
 from capcli.console import fmt, print_table, progress_bar, stderr_console
 from capcli.errors import UserError
 from capcli.store.identity import config_digest
@@ -78,10 +78,10 @@ def env_seed(split_seed: int, split: str, size: int) -> int:
 def _check(options: EvalOptions) -> list[int] | None:
     if options.split not in study.SPLITS:
         raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(study.SPLITS)}")
-    if options.env is not None and options.env not in study.ENVS:
-        raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(study.ENVS)}")
-    if options.arch is not None and options.arch not in study.ARCHS:
-        raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(study.ARCHS)}")
+    if options.env is not None and registry.find_env(options.env) is None:
+        raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(registry.envs())}")
+    if options.arch is not None and registry.find_arch(options.arch) is None:
+        raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(registry.archs())}")
     if options.scene not in SCENES:
         raise UserError(f"unknown --scene {options.scene!r}; expected one of {', '.join(SCENES)}")
     if options.steps not in SCENES:
@@ -125,7 +125,6 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
                  on_size: Callable[[int, float], None] = lambda size, ret: None) -> Outcome:
     """Evaluate one finished run on every size of the split and write its episode file."""
     from capcli.envs import make_env
-    from capcli.envs.teams import NEW_ROBOT_RANGES
     from capcli.envs.world import world_geometry
     from capcli.evaluation.rollout import rollout, summarise
     from capcli.policies.acting import actor_from_checkpoint
@@ -148,7 +147,7 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
         "stochastic": options.stochastic, "per_step": options.steps, "config": cfg, "world": world,
         "env_seeds": {str(s): env_seed(options.split_seed, options.split, s) for s in sizes},
         "teams": {str(s): {"capabilities": t.capabilities.tolist(), "ids": t.ids.tolist()} for s, t in teams.items()},
-        "new_robots": NEW_ROBOT_RANGES.get(run.env, ""),
+        "new_robots": registry.get_env(run.env).new_robots_text,
     }
     path = run.eval_path(options.split)
     returns: list[float] = []
@@ -219,8 +218,17 @@ def _skip_reason(run: Any, options: EvalOptions) -> str | None:
         return f"not finished (status {status}); finish it with `capcli train` first"
     if not run.final_checkpoint.is_file():
         return f"status done but no final checkpoint at {run.final_checkpoint}; retrain it with --force"
-    if run.arch not in study.ARCHS:
-        return f"unknown architecture {run.arch!r} in the store layout"
+    try:
+        registry.load_recorded(run.read_run_json())  # a plugin that is a file beside a config folder
+    except UserError:
+        pass
+    if registry.find_arch(run.arch) is None:
+        return f"unknown architecture {run.arch!r} in the store layout (a plugin that is not installed?)"
+    env = registry.find_env(run.env)
+    if env is None:
+        return f"unknown env {run.env!r} in the store layout (a plugin that is not installed?)"
+    if options.split not in env.splits:
+        return f"split {options.split} does not apply to env {run.env} (its spec's splits: {', '.join(env.splits)})"
     if not study.applies(run.env, options.split, run.arch):
         return f"{run.arch} is an ID architecture and cannot act for robots outside the training pool"
     return None

@@ -45,9 +45,11 @@ def _capcli() -> dict[str, Any]:
 
 
 def check_env_name(env_name: str) -> str:
-    names = _capcli()["ENV_NAMES"]
-    if env_name not in names:
-        raise ValueError(f"unknown env {env_name!r}; expected one of {list(names)}")
+    """``env_name`` if the registry knows it (capcli's envs and the plugins'), else ``ValueError``."""
+    from capcli import registry
+
+    if registry.find_env(env_name) is None:
+        raise ValueError(f"unknown env {env_name!r}; expected one of {list(registry.envs())}")
     return env_name
 
 

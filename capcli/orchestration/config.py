@@ -1,7 +1,10 @@
-"""Hydra composition of ``conf/`` against the typed schema in ``capcli.orchestration.schema``.
+"""Hydra composition of ``conf/`` against the typed schema in ``capcli.schema``.
 
 The schema is registered in Hydra's ConfigStore as ``capcli_schema`` (the first entry of
-``conf/config.yaml``'s defaults), so every composed config is type-checked and closed.
+``conf/config.yaml``'s defaults), so every composed config is type-checked and closed. Every
+architecture and env of the registry that has no YAML option is a ConfigStore option of its group
+(``arch=ca_attn`` for a plugin's arch, typed by its own config class), and the plugins a
+``--config-dir``'s ``plugins.yaml`` names are registered before anything is composed.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from capcli.errors import UserError
-from capcli.orchestration.schema import TrainConfig
+from capcli.schema import TrainConfig
 
 SCHEMA_NAME = "capcli_schema"
 GROUPS = ("env", "arch", "algo", "experiment")
@@ -25,6 +28,35 @@ def register_schema() -> None:
 
 
 register_schema()
+
+
+def register_plugin_options(overrides: Sequence[str] = ()) -> None:
+    """Register the plugins of the ``--config-dir`` folders in ``overrides`` and those an ``arch=``/``env=``
+    override names, then make every registered arch and env without a YAML option a ConfigStore option of
+    its group: ``arch=NAME`` is then the spec's config class with its defaults, ``env=NAME`` the env's
+    ``EnvConfig`` with its first variant. ``PluginError`` (one line) for a plugin that cannot be used."""
+    from capcli import registry
+    from capcli.schema import EnvConfig, arch_config_class
+
+    for folder in _user_dirs(overrides):
+        registry.load_config_dir(folder)
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        if sep and key.lstrip("+~") in ("arch", "env", "arch.name", "env.name"):
+            for name in value.split(","):
+                name = name.strip()
+                if not name or name in group_options(key.lstrip("+~").split(".")[0], _user_dirs(overrides)):
+                    continue
+                find = registry.find_arch if key.lstrip("+~").startswith("arch") else registry.find_env
+                find(name)  # loads the installed plugin of that name, if any
+    store = ConfigStore.instance()
+    own = {g: set(group_options(g)) for g in ("arch", "env")}
+    for name in registry.archs(installed=False):
+        if name not in own["arch"]:
+            store.store(group="arch", name=name, node=arch_config_class(name)(name=name))
+    for name, spec in registry.envs(installed=False).items():
+        if name not in own["env"]:
+            store.store(group="env", name=name, node=EnvConfig(name=name, variant=spec.variants[0]))
 
 
 def conf_dir() -> Path:
@@ -89,10 +121,20 @@ def _user_dirs(overrides: Sequence[str]) -> list[Path]:
 
 
 def to_train_config(cfg: DictConfig | dict[str, Any]) -> TrainConfig:
-    """A composed (or loaded) config as the typed ``TrainConfig``; the ``hydra`` node is dropped."""
+    """A composed (or loaded) config as the typed ``TrainConfig``; the ``hydra`` node is dropped. The ``arch``
+    node is typed by its architecture's config class (``capcli.schema.arch_config_class``), so an
+    architecture's own hyper-parameters are checked too; ``ValueError`` for an unknown architecture."""
+    from capcli.schema import ArchConfig, arch_config_class
+
     node = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
     node = OmegaConf.masked_copy(node, [k for k in node.keys() if k != "hydra"])
-    merged = OmegaConf.merge(OmegaConf.structured(TrainConfig), node)
+    name = OmegaConf.select(node, "arch.name", default=None)
+    schema = OmegaConf.structured(TrainConfig)
+    if isinstance(name, str):
+        cls = arch_config_class(name)
+        if cls is not ArchConfig:  # the class's defaults under the node's values; capcli's own keep the schema
+            schema.arch = OmegaConf.structured(cls(name=name))
+    merged = OmegaConf.merge(schema, node)
     return OmegaConf.to_object(merged)  # type: ignore[return-value]
 
 
@@ -103,6 +145,7 @@ def compose(overrides: Sequence[str] = ()) -> TrainConfig:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
+    register_plugin_options(overrides)
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             cfg = hydra_compose(config_name="config", overrides=list(overrides))
@@ -141,6 +184,6 @@ def describe_config_error(err: BaseException, user_dirs: Sequence[Path] = ()) ->
     hints = "; ".join(f"{g}: {', '.join(group_options(g, user_dirs))}" for g in GROUPS)
     return (
         f"bad configuration: {' '.join(parts)}\n"
-        f"valid group options: {hints}. Keys and types: capcli/orchestration/schema.py; "
+        f"valid group options: {hints}. Keys and types: capcli/schema.py; "
         "show the composed config with `capcli train --cfg job`."
     )

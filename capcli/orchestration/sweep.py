@@ -26,16 +26,14 @@ from capcli import stopping
 from capcli.errors import UserError
 from capcli.orchestration.config import checked_train_config, compose, conf_dir, describe_config_error
 from capcli.orchestration.progress import TrainProgress
-from capcli.orchestration.schema import TrainConfig
 from capcli.provenance import versions
+from capcli.schema import TrainConfig, incidental_paths
 from capcli.store.atomic import atomic_write_json
-from capcli.store.identity import INCIDENTAL_KEYS, INCIDENTAL_PATHS, NOTE_PATHS
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
 
-# Keys that may differ between two invocations of the same run without changing its result: top-level ones,
-# and when checkpoints are written (a resume is exact from any update boundary).
-_INCIDENTAL_KEYS = INCIDENTAL_KEYS
-_INCIDENTAL_PATHS = INCIDENTAL_PATHS + NOTE_PATHS  # free text (a preset's description) never blocks a run
+# Keys that may differ between two invocations of the same run without changing what it learns (the schema's
+# incidental marks, every generation): a resume ignores them.
+_INCIDENTAL = frozenset(incidental_paths())
 
 
 IDENTITY_KEYS = ("experiment", "env", "arch", "seed")
@@ -79,7 +77,7 @@ def swept_keys(overrides: Sequence[str]) -> list[str]:
 def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
     diffs = []
     for key in sorted(set(old) | set(new)):
-        if (not prefix and key in _INCIDENTAL_KEYS) or f"{prefix}{key}" in _INCIDENTAL_PATHS:
+        if f"{prefix}{key}" in _INCIDENTAL:
             continue
         a, b = old.get(key), new.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
@@ -237,8 +235,12 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             extension = {} if extended_from is None else {"extended_from": extended_from}
             if cfg.sweep_keys:
                 extension["setting"] = setting_of(cfg)
+            from capcli import registry
+
+            loaded = registry.provenance(cfg.env.name, cfg.arch.name)  # a plugin's module and version
             run.write_status("running", drop=("traceback", "finished"), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                             pid=os.getpid(), resumed=resumed, error="", **extension, **versions())
+                             pid=os.getpid(), resumed=resumed, error="", **extension, **versions(),
+                             **({"plugins": loaded} if loaded else {}))
             try:
                 from capcli import ppo
 
@@ -333,6 +335,7 @@ def train_job(cfg: DictConfig) -> dict[str, Any]:
 
 def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
     try:
+        _load_config_dir_plugins()  # a launcher's worker process has not seen them
         train_cfg = checked_train_config(cfg)  # before any file or lock of the run exists
     except UserError as err:
         return _record_result(result_path, {"run": "?", "status": "failed", "steps": 0, "return": float("nan"),
@@ -350,6 +353,14 @@ def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
     with progress:
         outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested))
     return _record_result(result_path, outcome)
+
+
+def _load_config_dir_plugins() -> None:
+    from capcli import registry
+
+    for entry in HydraConfig.get().searchpath:
+        if str(entry).startswith("file://"):
+            registry.load_config_dir(str(entry)[len("file://"):])
 
 
 _IN_PROCESS_RESULTS: list[dict[str, Any]] = []
@@ -394,6 +405,19 @@ def _validate(overrides: Sequence[str]) -> list[TrainConfig]:
     return [compose(job) for job in grid]
 
 
+def _probe(jobs: Sequence[TrainConfig]) -> None:
+    """Build every (env, arch) of the sweep once and check its shapes (``policies.probe``), so a broken plugin
+    fails here, before a run folder exists."""
+    from capcli.policies.probe import probe
+
+    seen = set()
+    for job in jobs:
+        key = (repr(job.env), repr(job.arch))
+        if key not in seen:
+            seen.add(key)
+            probe(job.env, job.arch)
+
+
 def _check_store(root: str) -> None:
     path = Path(root)
     if path.exists() and not path.is_dir():
@@ -423,6 +447,9 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
                         "give one of them")
     if cfg_only is not None and cfg_only not in ("job", "hydra", "all"):
         raise UserError(f"--cfg must be job, hydra or all, got {cfg_only!r}")
+    from capcli.orchestration.config import register_plugin_options
+
+    register_plugin_options(overrides)  # a bad plugin is one line here; Hydra then finds a plugin's options
     if cfg_only:
         # the job's own config resolves alone (e.g. experiment=paper's per-env budget); Hydra's
         # node refers to keys outside itself, so it is shown as written
@@ -432,6 +459,7 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
 
     check_launcher(overrides)  # Slurm or Ray asked for but not installed or not reachable: one message
     jobs = _validate(overrides)
+    _probe(jobs)
     multirun = multirun or _is_sweep(overrides)
     if keys := swept_keys(overrides):  # each setting of these trains into its own folder
         overrides = overrides + [f"sweep_keys=[{','.join(keys)}]"]

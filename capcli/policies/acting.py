@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from capcli.envs.api import Team
-from capcli.policies.registry import make_actor
+from capcli.policies.registry import arch_config, build_actor
 
 
 def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -27,8 +27,11 @@ def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") 
 def actor_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> nn.Module:
     """The trained actor of a loaded checkpoint (eval mode, on ``device``)."""
     meta = ckpt["meta"]
-    actor = make_actor(meta["arch"], meta["obs_dim"], meta["cap_dim"], meta["hidden"],
-                       meta.get("aggregation", "paper")).to(device)
+    # ``arch_config`` holds every setting (an architecture's own too); older checkpoints name hidden, aggregation
+    settings = dict(meta.get("arch_config") or {"hidden": meta["hidden"], "aggregation": meta.get("aggregation",
+                                                                                                  "paper")})
+    settings.pop("name", None)
+    actor = build_actor(arch_config(meta["arch"], **settings), meta["obs_dim"], meta["cap_dim"]).to(device)
     actor.load_state_dict(ckpt["actor"])
     return actor.eval()
 

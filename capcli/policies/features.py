@@ -6,19 +6,13 @@ capability vector. Both the actors and the centralised critic build their inputs
 
 from __future__ import annotations
 
-from enum import Enum
-
 import torch
 import torch.nn.functional as F
 
 from capcli.envs.api import POOL_SIZE, Team
+from capcli.specs import Extra
 
-
-class Extra(str, Enum):
-    """What an architecture appends to each robot's own observation."""
-
-    ID = "id"
-    CAPABILITY = "capability"
+__all__ = ["Extra", "actor_inputs", "check_team", "extra_dim", "extra_features"]
 
 
 def extra_dim(extra: Extra, cap_dim: int) -> int:
@@ -28,10 +22,13 @@ def extra_dim(extra: Extra, cap_dim: int) -> int:
 def check_team(extra: Extra, team: Team) -> None:
     """ID architectures can only run robots from the training pool (ids 0..POOL_SIZE-1)."""
     if extra is Extra.ID and bool((team.ids < 0).any() | (team.ids >= POOL_SIZE).any()):
+        from capcli import registry
+
+        aware = ", ".join(n for n, s in registry.archs(installed=False).items() if not s.uses_ids)
         raise ValueError(
-            "ID architectures need pool robots: every team id must be in 0..19, but this team "
+            f"ID architectures need pool robots: every team id must be in 0..{POOL_SIZE - 1}, but this team "
             "has robots with no pool id (-1, e.g. the new-robots split); use a capability-aware "
-            "architecture (ca_mlp, ca_gnn, ca_cc_gnn) for new robots"
+            f"architecture ({aware}) for new robots"
         )
 
 

@@ -15,6 +15,8 @@ capability is communicated (enters the encoder, CA+CC and ID) or only reaches th
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -60,3 +62,17 @@ class GNNActor(nn.Module):
     def forward(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor) -> torch.Tensor:
         """``obs`` (B, N, obs_dim), ``adjacency`` (B, N, N) bool without self loops -> logits (B, N, 5)."""
         return self.forward_inputs(self.inputs(obs, team), adjacency)
+
+
+def build_id_gnn(obs_dim: int, cap_dim: int, config: Any) -> GNNActor:
+    return GNNActor(obs_dim, cap_dim, Extra.ID, True, config.hidden, config.aggregation)
+
+
+def build_ca_gnn(obs_dim: int, cap_dim: int, config: Any) -> GNNActor:
+    """Capability only at the head: aware, not communicated."""
+    return GNNActor(obs_dim, cap_dim, Extra.CAPABILITY, False, config.hidden, config.aggregation)
+
+
+def build_ca_cc_gnn(obs_dim: int, cap_dim: int, config: Any) -> GNNActor:
+    """Capability in the encoder input: communicated through the graph."""
+    return GNNActor(obs_dim, cap_dim, Extra.CAPABILITY, True, config.hidden, config.aggregation)

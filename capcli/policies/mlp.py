@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -38,3 +40,11 @@ class MLPActor(nn.Module):
     def forward(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor | None = None) -> torch.Tensor:
         """``obs`` (B, N, obs_dim) -> logits (B, N, 5). ``adjacency`` is ignored (no communication)."""
         return self.net(self.inputs(obs, team))
+
+
+def build_id_mlp(obs_dim: int, cap_dim: int, config: Any) -> MLPActor:
+    return MLPActor(obs_dim, cap_dim, Extra.ID, config.hidden)
+
+
+def build_ca_mlp(obs_dim: int, cap_dim: int, config: Any) -> MLPActor:
+    return MLPActor(obs_dim, cap_dim, Extra.CAPABILITY, config.hidden)

@@ -1,94 +1,80 @@
-"""The architectures: one ``ArchSpec`` per name (adding one means one entry in ``ARCHS``)."""
+"""The architectures' actors and critics, built from their specs in ``capcli.registry``.
+
+An architecture is an ``ArchSpec`` there (name, label, colour, input kind, graph, config class, builder);
+adding one to capcli is its actor module plus one entry in ``capcli.registry.BUILTIN_ARCHS``, and a plugin's
+is registered the same way (``capcli.plugins``). This module only turns a spec into networks.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from typing import Any
 
 from torch import nn
 
-from capcli import study
-from capcli.envs.api import Team
+from capcli import registry
 from capcli.policies.critic import CentralCritic
-from capcli.policies.features import Extra, check_team
-from capcli.policies.gnn import GNNActor
-from capcli.policies.mlp import MLPActor
-
-ActorBuilder = Callable[[int, int, int, str], nn.Module]
-"""(obs_dim, cap_dim, hidden, aggregation) -> actor with forward(obs, team, adjacency) -> logits (B, N, 5)."""
+from capcli.specs import ArchSpec, resolve
 
 
-@dataclass(frozen=True)
-class ArchSpec:
-    name: str
-    extra: Extra
-    """What is appended to each robot's observation (pool id or capability)."""
-    graph: bool
-    """Communicates over the env's graph (GNN)."""
-    builder: ActorBuilder
-    description: str
+class _Archs(dict):
+    """``ARCHS``: name -> spec of every architecture registered so far (capcli's first), read live so a plugin
+    registered after import is in it too."""
 
-    @property
-    def uses_ids(self) -> bool:
-        return study.uses_ids(self.name)
+    def _now(self) -> dict[str, ArchSpec]:
+        return registry.archs(installed=False)
 
-    @property
-    def uses_capabilities(self) -> bool:
-        return self.extra is Extra.CAPABILITY
+    def __getitem__(self, key: str) -> ArchSpec:
+        return self._now()[key]
 
-    def check_team(self, team: Team) -> None:
-        """ValueError if this architecture cannot run the team (ID architectures and robots outside the pool)."""
-        check_team(self.extra, team)
+    def __contains__(self, key: object) -> bool:
+        return key in self._now()
 
+    def __iter__(self):
+        return iter(self._now())
 
-def _mlp(extra: Extra) -> ActorBuilder:
-    return lambda obs_dim, cap_dim, hidden, aggregation: MLPActor(obs_dim, cap_dim, extra, hidden)
+    def __len__(self) -> int:
+        return len(self._now())
 
+    def keys(self):
+        return self._now().keys()
 
-def _gnn(extra: Extra, extra_in_encoder: bool) -> ActorBuilder:
-    return lambda obs_dim, cap_dim, hidden, aggregation: GNNActor(obs_dim, cap_dim, extra, extra_in_encoder, hidden,
-                                                                 aggregation)
+    def values(self):
+        return self._now().values()
 
+    def items(self):
+        return self._now().items()
 
-def _extra(name: str) -> Extra:
-    """ID architectures (``capcli.study.ID_ARCHS``) append the pool id; the others the capability."""
-    return Extra.ID if study.uses_ids(name) else Extra.CAPABILITY
+    def get(self, key: str, default: Any = None) -> Any:
+        return self._now().get(key, default)
 
 
-ARCHS: dict[str, ArchSpec] = {
-    spec.name: spec
-    for spec in [
-        ArchSpec("id_mlp", _extra("id_mlp"), False, _mlp(_extra("id_mlp")), "ID(MLP): own obs + one-hot pool id"),
-        ArchSpec(
-            "id_gnn", _extra("id_gnn"), True, _gnn(_extra("id_gnn"), True), "ID(GNN): one-hot pool id communicated"
-        ),
-        ArchSpec("ca_mlp", _extra("ca_mlp"), False, _mlp(_extra("ca_mlp")), "CA(MLP): own obs + capability"),
-        ArchSpec(
-            "ca_gnn", _extra("ca_gnn"), True, _gnn(_extra("ca_gnn"), False), "CA(GNN): capability only at the head"
-        ),
-        ArchSpec(
-            "ca_cc_gnn",
-            _extra("ca_cc_gnn"),
-            True,
-            _gnn(_extra("ca_cc_gnn"), True),
-            "CA+CC(GNN): capability communicated",
-        ),
-    ]
-}
+ARCHS: dict[str, ArchSpec] = _Archs()
 
 
 def get_arch(arch: str) -> ArchSpec:
-    if arch not in ARCHS:
-        raise ValueError(f"unknown architecture {arch!r}; valid: {', '.join(ARCHS)}")
-    return ARCHS[arch]
+    """The spec of ``arch`` (capcli's or a plugin's); ``ValueError`` naming the known ones."""
+    return registry.get_arch(arch)
 
 
-def make_actor(arch: str, obs_dim: int, cap_dim: int, hidden: int = 64, aggregation: str = "paper") -> nn.Module:
-    """The shared actor of ``arch``: ``forward(obs (B,N,obs_dim), team, adjacency (B,N,N) bool) -> logits (B,N,5)``."""
-    return get_arch(arch).builder(obs_dim, cap_dim, hidden, aggregation)
+def arch_config(arch: str, **settings: Any) -> Any:
+    """The config of ``arch`` (its spec's config class) with ``settings``; checked by its ``__post_init__``."""
+    from capcli.schema import arch_config_class
+
+    return arch_config_class(arch)(name=arch, **settings)
+
+
+def build_actor(config: Any, obs_dim: int, cap_dim: int) -> nn.Module:
+    """The shared actor of ``config.name`` with its settings (``capcli.policies.protocol.Actor``)."""
+    return resolve(get_arch(config.name).builder)(obs_dim, cap_dim, config)
+
+
+def make_actor(arch: str, obs_dim: int, cap_dim: int, hidden: int = 64, aggregation: str = "paper",
+               **settings: Any) -> nn.Module:
+    """The shared actor of ``arch``: ``forward(obs (B,N,obs_dim), team, adjacency (B,N,N) bool) -> logits (B,N,5)``.
+    ``settings``: an architecture's own hyper-parameters (its config class's fields)."""
+    return build_actor(arch_config(arch, hidden=hidden, aggregation=aggregation, **settings), obs_dim, cap_dim)
 
 
 def make_critic(arch: str, obs_dim: int, cap_dim: int, team_size: int, hidden: int = 64) -> CentralCritic:
     """Centralised critic over the actor inputs of ``arch``: ``forward(obs, team) -> values (B, N)``."""
     return CentralCritic(obs_dim, cap_dim, get_arch(arch).extra, team_size, hidden)
-

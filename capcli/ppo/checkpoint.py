@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from capcli.orchestration.schema import TrainConfig
 from capcli.ppo.parts import Parts
 from capcli.ppo.rollout import EpisodeStats
+from capcli.schema import TrainConfig
 from capcli.store.checksum import read_verified, write_checked
 from capcli.store.identity import identity_of
 
@@ -35,7 +35,8 @@ def checkpoint(
     meta = {"arch": cfg.arch.name, "env": cfg.env.name, "variant": cfg.env.variant, "obs_dim": env.obs_dim,
             "cap_dim": env.cap_dim, "hidden": cfg.arch.hidden, "aggregation": cfg.arch.aggregation,
             "team_size": cfg.env.team_size, "steps": steps,
-            "comm_radius": cfg.env.comm_radius, "seed": cfg.seed}
+            "comm_radius": cfg.env.comm_radius, "seed": cfg.seed,
+            "arch_config": dataclasses.asdict(cfg.arch)}  # every setting of the actor, a plugin's own included
     config = config_dict(cfg)
     return {
         "meta": meta,

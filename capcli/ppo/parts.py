@@ -14,8 +14,9 @@ from torch import nn
 from capcli.envs import make_env
 from capcli.envs.api import Env
 from capcli.envs.teams import TeamResampler
-from capcli.orchestration.schema import AlgoConfig, TrainConfig
-from capcli.policies import get_arch, make_actor, make_critic
+from capcli.policies import get_arch, make_critic
+from capcli.policies.registry import build_actor
+from capcli.schema import ADVANTAGES, AlgoConfig, TrainConfig
 
 
 def resolve_device(name: str) -> torch.device:
@@ -40,8 +41,8 @@ def check_algo(algo: AlgoConfig) -> None:
     if algo.num_minibatches > algo.num_envs * algo.num_steps:
         raise ValueError(f"algo.num_minibatches={algo.num_minibatches} exceeds the rollout's num_envs x num_steps "
                          f"= {algo.num_envs * algo.num_steps} rows")
-    if algo.advantage not in ("gae", "nstep"):
-        raise ValueError(f"algo.advantage must be 'gae' or 'nstep', got {algo.advantage!r}")
+    if algo.advantage not in ADVANTAGES:
+        raise ValueError(f"algo.advantage must be one of {list(ADVANTAGES)}, got {algo.advantage!r}")
 
 
 @dataclass
@@ -72,7 +73,7 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
         cfg.env.name, algo.num_envs, resample_every=algo.resample_every, seed=cfg.seed, device=str(device)
     )
     get_arch(cfg.arch.name).check_team(resampler.team)
-    actor = make_actor(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.arch.hidden, cfg.arch.aggregation).to(device)
+    actor = build_actor(cfg.arch, env.obs_dim, env.cap_dim).to(device)
     critic = make_critic(cfg.arch.name, env.obs_dim, env.cap_dim, cfg.env.team_size, cfg.arch.hidden).to(device)
     target_critic = copy.deepcopy(critic).requires_grad_(False)
     # Two groups so the gradient norm is clipped per network (as separate actor and critic

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from capcli.orchestration.schema import AlgoConfig, TrainConfig
 from capcli.ppo import checkpoint as ckpt
 from capcli.ppo.functional import (
     categorical_logprob_entropy,
@@ -34,6 +33,7 @@ from capcli.ppo.functional import (
 from capcli.ppo.logger import log, make_logger
 from capcli.ppo.parts import Parts, build_parts, resolve_device
 from capcli.ppo.rollout import EpisodeStats, Rollout, collect
+from capcli.schema import AlgoConfig, TrainConfig
 from capcli.store.runs import RunDir
 
 

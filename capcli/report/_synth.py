@@ -137,8 +137,8 @@ def write_run_record(root: Path, experiment: str, env: str, arch: str, seed: int
     """A run folder's config.yaml (the schema's defaults for env/arch/seed), run.json and final checkpoint
     (bytes with their checksum sidecar, which is all the store checks), as ``capcli train`` leaves them."""
     from capcli import __version__
-    from capcli.orchestration.schema import AlgoConfig, ArchConfig, EnvConfig, ExperimentConfig, TrainConfig
     from capcli.provenance import git_revision
+    from capcli.schema import AlgoConfig, ArchConfig, EnvConfig, ExperimentConfig, TrainConfig
     from capcli.store.checksum import write_checked
     from capcli.store.runs import RunDir, write_config
 

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from capcli.report.spec import CA_ARCHS, ENV_TITLE, ID_ARCHS, METRIC_BY_COLUMN, SPLIT_TITLE, arch_label
+from capcli.report.spec import ENV_TITLE, METRIC_BY_COLUMN, SPLIT_TITLE, arch_label
 from capcli.report.stats import (
     Comparison,
     holm,
@@ -26,6 +26,13 @@ from capcli.report.stats import (
     probability_of_improvement,
     shifted_pvalues,
 )
+
+# The paper's architectures and envs, named here rather than taken from the registry: a user's arch appears in
+# the tables and figures, never in the paper's claims (add a claim of your own for it).
+ID_ARCHS: tuple[str, ...] = ("id_mlp", "id_gnn")
+CA_ARCHS: tuple[str, ...] = ("ca_mlp", "ca_gnn", "ca_cc_gnn")
+PAPER_ARCHS: tuple[str, ...] = ID_ARCHS + CA_ARCHS
+PAPER_ENVS: tuple[str, ...] = ("hmt", "hsn")
 
 MIN_SEEDS = 3          # 3 vs 3 seeds all ordered one way happens by chance with p = 1/20
 ALPHA = 0.05

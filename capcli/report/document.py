@@ -14,7 +14,7 @@ from capcli.report.claims import FAILS, HOLDS, INCONCLUSIVE, ClaimResult
 from capcli.report.diagnose import one_material_runs
 from capcli.report.figures import Figure
 from capcli.report.load import StoreData
-from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, arch_sort_key
+from capcli.report.spec import SPLIT_TITLE, arch_label, arch_sort_key, env_title
 from capcli.report.tables import markdown_table, study_order, summary_markdown
 
 
@@ -41,7 +41,7 @@ def _inventory(data: StoreData) -> str:
         cells = ", ".join(f"{arch_label(a)} {s} seed{'s' * (s != 1)} / {n} ep." for a, s, n in
                           zip(g["arch"], g["seeds"], g["episodes"]))
         sizes = ", ".join(map(str, sorted(ep[(ep["env"] == env) & (ep["split"] == split)]["team_size"].unique())))
-        rows.append([ENV_TITLE.get(env, env), SPLIT_TITLE.get(split, split), sizes, cells])
+        rows.append([env_title(env), SPLIT_TITLE.get(split, split), sizes, cells])
     return markdown_table(["env", "split", "team sizes", "arch: seeds / episodes"], rows)
 
 

@@ -27,16 +27,17 @@ from matplotlib.collections import PolyCollection
 from matplotlib.patches import Patch
 
 from capcli.report.spec import (
-    BOX_METRICS,
-    BY_STEP,
-    ENV_TITLE,
-    METRIC_BY_COLUMN,
+    ENVS,
     SPLIT_TITLE,
     SPLITS,
     arch_colour,
     arch_label,
     arch_sort_key,
+    box_metrics,
+    by_step,
+    env_title,
 )
+from capcli.report.spec import metric as metric_spec
 from capcli.report.stats import StepCurve, series_matrix, step_curves
 from capcli.store.atomic import atomic_write_bytes
 
@@ -114,7 +115,7 @@ def _segments(*ends: np.ndarray) -> np.ndarray:
 def _box_panel(ax, frame: pd.DataFrame, metric: str, archs: list[str]) -> None:
     """Box plots drawn from their statistics, each kind of part as one artist (boxes, whiskers and
     caps, medians, means): ``Axes.boxplot`` makes six per box, and a sweep's figures have hundreds."""
-    spec = METRIC_BY_COLUMN[metric]
+    spec = metric_spec(metric)
     values = pd.to_numeric(frame[metric], errors="coerce").to_numpy(float) * spec.scale
     arch_of = frame["arch"].to_numpy()
     stats, present = [], []
@@ -150,7 +151,7 @@ def _box_panel(ax, frame: pd.DataFrame, metric: str, archs: list[str]) -> None:
 
 def box_figure(episodes: pd.DataFrame, env: str, split: str, path: Path) -> Figure | None:
     frame = episodes[(episodes["env"] == env) & (episodes["split"] == split)]
-    metrics = [m for m in BOX_METRICS.get(env, ("return",)) if m in frame.columns]
+    metrics = [m for m in box_metrics(env) if m in frame.columns]
     if frame.empty or not metrics:
         return None
     sizes = sorted(frame["team_size"].unique())
@@ -163,9 +164,9 @@ def box_figure(episodes: pd.DataFrame, env: str, split: str, path: Path) -> Figu
             _box_panel(ax, at_size, metric, archs)
             if r == 0:
                 ax.set_title(f"{size} robots", fontsize=10)
-    title = f"{ENV_TITLE.get(env, env)}: {SPLIT_TITLE.get(split, split)}"
+    title = f"{env_title(env)}: {SPLIT_TITLE.get(split, split)}"
     _finish(fig, archs, path, title)
-    caption = (f"{title}: " + ", ".join(METRIC_BY_COLUMN[m].label for m in metrics) +
+    caption = (f"{title}: " + ", ".join(metric_spec(m).label for m in metrics) +
                " per architecture and team size (boxes over all episodes of all seeds; dot = mean).")
     return Figure(path, title, caption)
 
@@ -173,7 +174,8 @@ def box_figure(episodes: pd.DataFrame, env: str, split: str, path: Path) -> Figu
 def train_teams_figure(episodes: pd.DataFrame, path: Path) -> Figure | None:
     """The paper's Fig. 2: every architecture on the training teams, one panel per env metric."""
     frame = episodes[episodes["split"] == "train"]
-    panels = [(env, m) for env in ("hmt", "hsn") for m in BOX_METRICS[env]
+    envs = [e for e in ENVS if (frame["env"] == e).any()] + sorted(set(frame["env"]) - set(ENVS))
+    panels = [(env, m) for env in envs for m in box_metrics(env)
               if m in frame.columns and (frame["env"] == env).any()]
     if not panels:
         return None
@@ -181,7 +183,7 @@ def train_teams_figure(episodes: pd.DataFrame, path: Path) -> Figure | None:
     fig, axes = _grid(1, len(panels))
     for ax, (env, metric) in zip(axes[0], panels):
         _box_panel(ax, frame[frame["env"] == env], metric, archs)
-        ax.set_title(f"{ENV_TITLE[env]}: {METRIC_BY_COLUMN[metric].label}", fontsize=10)
+        ax.set_title(f"{env_title(env)}: {metric_spec(metric).label}", fontsize=10)
     _finish(fig, archs, path, "Evaluation on the training teams")
     return Figure(
         path, "Training teams", "Every architecture evaluated on the teams it was trained on (the paper's Fig. 2)."
@@ -193,7 +195,7 @@ def env_step_curves(episodes: pd.DataFrame, env: str) -> dict[str, dict[tuple, S
     is_env = (episodes["env"] == env).to_numpy()
     keys = episodes[["split", "team_size", "arch", "seed"]]
     out = {}
-    for s in BY_STEP:
+    for s in by_step():
         if s.env != env or s.column not in episodes.columns:
             continue
         matrix, rows = series_matrix(episodes[s.column])  # the other env's rows are null
@@ -204,7 +206,7 @@ def env_step_curves(episodes: pd.DataFrame, env: str) -> dict[str, dict[tuple, S
 
 
 def by_step_figure(curves: dict[str, dict[tuple, StepCurve]], env: str, split: str, path: Path) -> Figure | None:
-    series = [s for s in BY_STEP if s.env == env and any(k[0] == split for k in curves.get(s.column, ()))]
+    series = [s for s in by_step() if s.env == env and any(k[0] == split for k in curves.get(s.column, ()))]
     if not series:
         return None
     groups = {k for s in series for k in curves[s.column] if k[0] == split}
@@ -230,7 +232,7 @@ def by_step_figure(curves: dict[str, dict[tuple, StepCurve]], env: str, split: s
             ax.grid(alpha=0.3)
             if r == 0 or one_size:
                 ax.set_title(f"{size} robots", fontsize=10)
-    title = f"{ENV_TITLE.get(env, env)}: {SPLIT_TITLE.get(split, split)}, by step"
+    title = f"{env_title(env)}: {SPLIT_TITLE.get(split, split)}, by step"
     _finish(fig, archs, path, title)
     caption = (f"{title}: " + ", ".join(s.label for s in series) +
                " (line: mean over seeds of the per-seed mean over episodes; band: 95% bootstrap CI over seeds).")
@@ -243,7 +245,7 @@ CURVE_PANELS = (("return", "team return (rollout mean)", 1.0), ("quota_met", "% 
 
 
 def _curve_panels(curves: pd.DataFrame) -> list[tuple[str, str, str, float]]:
-    envs = [e for e in ("hmt", "hsn") if (curves["env"] == e).any()] + sorted(set(curves["env"]) - {"hmt", "hsn"})
+    envs = [e for e in ENVS if (curves["env"] == e).any()] + sorted(set(curves["env"]) - set(ENVS))
     panels = []
     for env in envs:
         rows = curves[curves["env"] == env]
@@ -275,7 +277,7 @@ def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
             ax.plot(x, y.mean(axis=0), color=arch_colour(arch), lw=1.6)
             if len(per_seed) > 1:
                 ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=arch_colour(arch), alpha=0.2, lw=0)
-        ax.set_title(ENV_TITLE.get(env, env), fontsize=10)
+        ax.set_title(env_title(env), fontsize=10)
         ax.set_xlabel("env steps", fontsize=9)
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)

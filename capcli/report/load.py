@@ -235,6 +235,20 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
+def _register_plugins(run: RunDir, record: dict) -> None:
+    """Make a plugin's arch and env known before anything is drawn (labels, colours, metrics): the plugins its
+    run.json records, else an installed plugin of that name. One that is gone leaves the names as they are."""
+    from capcli import registry
+    from capcli.errors import UserError
+
+    try:
+        registry.load_recorded(record)
+        registry.find_env(run.env)
+        registry.find_arch(run.arch)
+    except UserError:
+        pass
+
+
 def _read_setups(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
     """Each run's setup (``report.setup.run_setups``); why a run's config.yaml is unusable goes to
     ``data.bad_configs`` (``refuse_unvouched`` refuses those runs)."""
@@ -244,6 +258,7 @@ def _read_setups(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             data.records[run.name] = run.read_run_json()
         except (CorruptRunError, OSError):
             data.records[run.name] = {}
+        _register_plugins(run, data.records[run.name])
         config, problem = read_config(run)
         if problem:
             data.bad_configs[run.name] = problem

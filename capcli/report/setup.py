@@ -19,15 +19,15 @@ from typing import Any
 import pandas as pd
 
 from capcli.errors import UserError
-from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, arch_sort_key
-from capcli.study import PAPER_TOTAL_STEPS
+from capcli.report.spec import SPLIT_TITLE, arch_label, arch_sort_key, env_title, paper_total_steps
+from capcli.schema import incidental_paths
 
 SETUP_GROUPS = ("env", "arch", "algo")
-NOT_SETUP = frozenset({"env.name", "arch.name", "algo.name", "algo.checkpoint_every", "algo.log_every",
-                       "algo.log_stdout", "env.paper_total_steps"})
-"""Keys of the setup groups that do not change what a run learns, or that vary by design. The paper's
-budget is a label, not a setting: the report takes it from the study (``capcli.study.PAPER_TOTAL_STEPS``)
-whatever a config says, since configs built before the study knew each env's budget say 20M for HMT."""
+NOT_SETUP = frozenset({"env.name", "arch.name"} | {p for p in incidental_paths() if p.split(".")[0] in SETUP_GROUPS})
+"""Keys of the setup groups that vary by design (the names) or that the schema marks incidental (they cannot
+change what a run learns). The paper's budget is such a label: the report takes it from the env's spec
+(``EnvSpec.paper_total_steps``) whatever a config says, since configs built before the study knew each env's
+budget say 20M for HMT."""
 EVAL_KEYS = ("split_seed", "sizes", "teams_per_size", "episodes_per_team", "stochastic")
 
 
@@ -62,7 +62,7 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def _schema_defaults() -> dict[str, Any]:
-    from capcli.orchestration.schema import TrainConfig
+    from capcli.schema import TrainConfig
 
     return _flatten({g: v for g, v in dataclasses.asdict(TrainConfig()).items() if g in SETUP_GROUPS})
 
@@ -188,8 +188,8 @@ class EnvSetup:
 
     @property
     def paper_budget(self) -> int | None:
-        """The study's fact for this env (``capcli.study.PAPER_TOTAL_STEPS``), never a config's default."""
-        return PAPER_TOTAL_STEPS.get(self.env)
+        """The env spec's fact (``EnvSpec.paper_total_steps``), never a config's default."""
+        return paper_total_steps(self.env)
 
     @property
     def budget_share(self) -> float | None:
@@ -276,7 +276,7 @@ def render_setups(setups: dict[str, EnvSetup]) -> str:
             return (f"sizes {sizes}; {e['teams_per_size']} teams x {e['episodes_per_team']} episodes; "
                     f"split seed {e['split_seed']}; {mode} actions")
         add(f"evaluation: {SPLIT_TITLE.get(split, split)}", evaluation)
-    head = "| setting | " + " | ".join(ENV_TITLE.get(e, e) for e in envs) + " |"
+    head = "| setting | " + " | ".join(env_title(e) for e in envs) + " |"
     lines = [head, "|---|" + "---|" * len(envs)]
     lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in rows]
     return "\n".join(lines)

@@ -1,6 +1,9 @@
 """How the report shows the study: architectures (labels, colours), split and env titles, metrics.
 
-The facts themselves (which envs, splits, architectures, which use IDs) come from ``capcli.study``.
+Every fact comes from the specs in ``capcli.registry`` (capcli's own and the plugins' registered so far): an
+arch's label and colour, an env's title, its metrics and their direction, its by-step series and box plots.
+The constants below are capcli's own, in the study's order; the functions also answer for a plugin's arch or
+env (``report.load`` registers the plugins a store's runs name before anything is drawn).
 
 One table each, so every figure, table and claim uses the same order, names and colours.
 """
@@ -9,7 +12,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from capcli import study
+from capcli import registry, study
 
 
 class Arch(NamedTuple):
@@ -18,20 +21,13 @@ class Arch(NamedTuple):
     colour: str
 
 
-# Okabe-Ito colours (colour-blind safe): warm for ID baselines, cool for capability-aware ones.
-ARCHS: tuple[Arch, ...] = (
-    Arch("id_mlp", "ID(MLP)", "#E69F00"),
-    Arch("id_gnn", "ID(GNN)", "#D55E00"),
-    Arch("ca_mlp", "CA(MLP)", "#56B4E9"),
-    Arch("ca_gnn", "CA(GNN)", "#009E73"),
-    Arch("ca_cc_gnn", "CA+CC(GNN)", "#0072B2"),
-)
+ARCHS: tuple[Arch, ...] = tuple(Arch(s.name, s.label, s.colour) for s in registry.BUILTIN_ARCHS)
 ARCH_ORDER: tuple[str, ...] = study.ARCHS
 ARCH_LABEL: dict[str, str] = {a.key: a.label for a in ARCHS}
 ARCH_COLOUR: dict[str, str] = {a.key: a.colour for a in ARCHS}
 ID_ARCHS: tuple[str, ...] = study.ID_ARCHS
 CA_ARCHS: tuple[str, ...] = tuple(a for a in study.ARCHS if not study.uses_ids(a))
-OTHER_COLOUR = "#777777"  # an arch the study does not know still gets drawn
+OTHER_COLOUR = "#777777"  # an arch whose spec gives no colour (or that no spec describes) still gets drawn
 
 SPLITS: tuple[str, ...] = study.SPLITS
 SPLIT_TITLE: dict[str, str] = {
@@ -41,15 +37,26 @@ SPLIT_TITLE: dict[str, str] = {
     "large-teams": "large teams",
 }
 ENVS: tuple[str, ...] = tuple(sorted(study.ENVS))  # the report's order: HMT first, as the paper
-ENV_TITLE: dict[str, str] = {"hmt": "HMT", "hsn": "HSN"}
+ENV_TITLE: dict[str, str] = {s.name: s.title for s in registry.BUILTIN_ENVS}
+
+
+def _registered_arch(key: str):
+    return registry.archs(installed=False).get(key)
 
 
 def arch_label(key: str) -> str:
-    return ARCH_LABEL.get(key, key)
+    """``ARCH_LABEL`` (capcli's, or what ``report.compare`` puts there for a while), else the arch's spec."""
+    if key in ARCH_LABEL:
+        return ARCH_LABEL[key]
+    spec = _registered_arch(key)
+    return spec.label if spec is not None else key
 
 
 def arch_colour(key: str) -> str:
-    return ARCH_COLOUR.get(key, OTHER_COLOUR)
+    if key in ARCH_COLOUR:
+        return ARCH_COLOUR[key]
+    spec = _registered_arch(key)
+    return spec.colour if spec is not None and spec.colour else OTHER_COLOUR
 
 
 EXTRA_ORDER: tuple[str, ...] = ()
@@ -57,9 +64,21 @@ EXTRA_ORDER: tuple[str, ...] = ()
 
 
 def arch_sort_key(key: str) -> tuple[int, str]:
+    """capcli's archs in the study's order, then the groups ``EXTRA_ORDER`` names, then every other by name."""
     if key in ARCH_ORDER:
         return (ARCH_ORDER.index(key), key)
     return (len(ARCH_ORDER) + (EXTRA_ORDER.index(key) if key in EXTRA_ORDER else len(EXTRA_ORDER)), key)
+
+
+def env_title(env: str) -> str:
+    spec = registry.envs(installed=False).get(env)
+    return spec.title if spec is not None else env
+
+
+def paper_total_steps(env: str) -> int | None:
+    """The env spec's paper budget (None for an env the registry does not know, or one without)."""
+    spec = registry.envs(installed=False).get(env)
+    return spec.paper_total_steps if spec is not None else None
 
 
 applies = study.applies
@@ -73,24 +92,32 @@ class Metric(NamedTuple):
     higher_is_better: bool
 
 
-METRICS: tuple[Metric, ...] = (
+COMMON_METRICS: tuple[Metric, ...] = (
     Metric("return", "team return", None, 1.0, True),
     Metric("steps", "episode steps", None, 1.0, False),
-    Metric("steps_to_quota", "steps to meet quota", "hmt", 1.0, False),
-    Metric("quota_met", "% quota met", "hmt", 100.0, True),
-    Metric("surplus", "surplus delivered", "hmt", 1.0, False),
-    Metric("overlap", "pairwise overlap", "hsn", 1.0, False),
-    Metric("connected_final", "% fully connected (last step)", "hsn", 100.0, True),
-    Metric("connected_frac", "fraction of steps connected", "hsn", 1.0, True),
-    Metric("violations", "violations", "hsn", 1.0, False),
-    Metric("collisions", "collisions", "hsn", 1.0, False),
-    Metric("boundary_violations", "boundary violations", "hsn", 1.0, False),
 )
+
+
+def metrics() -> tuple[Metric, ...]:
+    """Every metric: the common ones, then each registered env's (capcli's first)."""
+    out = list(COMMON_METRICS)
+    for env in registry.envs(installed=False).values():
+        out += [Metric(m.column, m.label, env.name, m.scale, m.higher_is_better) for m in env.metrics]
+    return tuple(out)
+
+
+METRICS: tuple[Metric, ...] = metrics()
+"""capcli's own envs' metrics (``metrics()`` also holds the plugins')."""
 METRIC_BY_COLUMN: dict[str, Metric] = {m.column: m for m in METRICS}
 
 
+def metric(column: str) -> Metric:
+    """The metric of an episode column (KeyError when no registered env has it)."""
+    return METRIC_BY_COLUMN.get(column) or {m.column: m for m in metrics()}[column]
+
+
 def env_metrics(env: str) -> tuple[Metric, ...]:
-    return tuple(m for m in METRICS if m.env in (None, env))
+    return tuple(m for m in metrics() if m.env in (None, env))
 
 
 class Series(NamedTuple):
@@ -103,13 +130,24 @@ class Series(NamedTuple):
     percent_of_episodes: bool  # a share of episodes: the axis shows 0..100 whatever the data
 
 
-# Remaining quota is a fraction of the quota (negative = over-provision), as envs/hmt.py reports it.
-BY_STEP: tuple[Series, ...] = (
-    Series("quota_met_by_step", "% episodes with quota met", "hmt", 100.0, True),
-    Series("lumber_remaining_by_step", "% lumber quota remaining", "hmt", 100.0, False),
-    Series("concrete_remaining_by_step", "% concrete quota remaining", "hmt", 100.0, False),
-    Series("connected_by_step", "% fully connected", "hsn", 100.0, True),
-)
+def by_step() -> tuple[Series, ...]:
+    return tuple(Series(s.column, s.label, env.name, s.scale, s.percent_of_episodes)
+                 for env in registry.envs(installed=False).values() for s in env.by_step)
 
-# The metrics drawn as box plots per split and team size, as in the paper's figures.
-BOX_METRICS: dict[str, tuple[str, ...]] = {"hmt": ("return", "steps"), "hsn": ("return", "overlap")}
+
+BY_STEP: tuple[Series, ...] = by_step()
+
+
+def box_metrics(env: str) -> tuple[str, ...]:
+    """The metrics drawn as box plots per split and team size, as in the paper's figures."""
+    spec = registry.envs(installed=False).get(env)
+    return spec.box_metrics if spec is not None else ("return",)
+
+
+BOX_METRICS: dict[str, tuple[str, ...]] = {s.name: s.box_metrics for s in registry.BUILTIN_ENVS}
+
+
+def table_columns(env: str) -> tuple[str, ...]:
+    """The columns of summary.md for ``env`` (summary.csv has every metric)."""
+    spec = registry.envs(installed=False).get(env)
+    return spec.table_columns if spec is not None else ()

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from capcli.report.spec import METRICS, env_metrics
+from capcli.report.spec import env_metrics, metrics
 
 CONFIDENCE = 0.95
 N_RESAMPLES = 2000
@@ -83,7 +83,7 @@ def mean_ci_rows(values: np.ndarray, n_resamples: int = N_RESAMPLES) -> tuple[np
 
 
 def metric_columns(episodes: pd.DataFrame) -> list[str]:
-    return [m.column for m in METRICS if m.column in episodes.columns]
+    return [m.column for m in metrics() if m.column in episodes.columns]
 
 
 def seed_scores(episodes: pd.DataFrame) -> pd.DataFrame:
@@ -102,7 +102,7 @@ def seed_scores(episodes: pd.DataFrame) -> pd.DataFrame:
     applicable = {(env, m.column) for env in long["env"].unique() for m in env_metrics(env)}
     keep = [(e, m) in applicable for e, m in zip(long["env"], long["metric"])]
     long = long[np.asarray(keep, bool) & (long["n_episodes"] > 0)]
-    scale = long["metric"].map({m.column: m.scale for m in METRICS}).astype(float)
+    scale = long["metric"].map({m.column: m.scale for m in metrics()}).astype(float)
     long["value"] = long["value"] * scale
     return long.reset_index(drop=True)
 
@@ -115,7 +115,7 @@ def episode_spread(episodes: pd.DataFrame) -> pd.DataFrame:
         frame[col] = pd.to_numeric(frame[col], errors="coerce").astype(float)
     spread = frame.groupby(GROUP, observed=True)[cols].std().stack(future_stack=True).rename("episode_std")
     spread = spread.reset_index().rename(columns={f"level_{len(GROUP)}": "metric"})
-    scale = spread["metric"].map({m.column: m.scale for m in METRICS}).astype(float)
+    scale = spread["metric"].map({m.column: m.scale for m in metrics()}).astype(float)
     spread["episode_std"] = spread["episode_std"] * scale
     return spread
 

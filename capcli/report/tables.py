@@ -9,14 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from capcli.report.spec import ARCH_ORDER, ENV_TITLE, METRIC_BY_COLUMN, METRICS, SPLIT_TITLE, SPLITS, arch_label
+from capcli.report.spec import ARCH_ORDER, SPLIT_TITLE, SPLITS, arch_label, env_title, metrics, table_columns
 from capcli.store.atomic import atomic_write_bytes, atomic_write_text
-
-# The columns of summary.md per env (summary.csv has every metric).
-MD_METRICS: dict[str, tuple[str, ...]] = {
-    "hmt": ("return", "steps", "quota_met", "surplus"),
-    "hsn": ("return", "overlap", "connected_final", "connected_frac", "violations"),
-}
 
 
 def _ordered(values: Sequence[str], order: Sequence[str]) -> list[str]:
@@ -26,7 +20,8 @@ def _ordered(values: Sequence[str], order: Sequence[str]) -> list[str]:
 
 def study_order(frame: pd.DataFrame) -> pd.DataFrame:
     """Sort by env, split (train first), team size, arch (the fixed order), metric (spec order)."""
-    keys = {"env": None, "split": SPLITS, "team_size": None, "arch": ARCH_ORDER, "metric": [m.column for m in METRICS]}
+    keys = {"env": None, "split": SPLITS, "team_size": None, "arch": ARCH_ORDER,
+            "metric": [m.column for m in metrics()]}
     cols, ranks = [], {}
     for col, order in keys.items():
         if col not in frame.columns:
@@ -116,19 +111,20 @@ def summary_markdown(summary: pd.DataFrame, heading_level: int = 2) -> str:
     if summary.empty:
         return "\n".join(parts + ["No evaluation episodes in this store yet.", ""])
     for (env, split), block in summary.groupby(["env", "split"], sort=False, observed=True):
-        metrics = [m for m in MD_METRICS.get(env, ()) if m in set(block["metric"])] or \
-            _ordered(block["metric"].unique().tolist(), [m.column for m in METRICS])
+        known = {m.column: m for m in metrics()}
+        columns = [m for m in table_columns(env) if m in set(block["metric"])] or \
+            _ordered(block["metric"].unique().tolist(), list(known))
         headers = ["team size", "arch", "seeds", "episodes"] + [
-            METRIC_BY_COLUMN[m].label if m in METRIC_BY_COLUMN else m for m in metrics
+            known[m].label if m in known else m for m in columns
         ]
         rows = []
         for (size, arch), g in block.groupby(["team_size", "arch"], sort=False, observed=True):
             by_metric = g.set_index("metric")
-            first = by_metric.loc[metrics[0]] if metrics[0] in by_metric.index else by_metric.iloc[0]
+            first = by_metric.loc[columns[0]] if columns[0] in by_metric.index else by_metric.iloc[0]
             row = [str(size), arch_label(arch), str(int(first["n_seeds"])), str(int(first["n_episodes"]))]
-            for m in metrics:
+            for m in columns:
                 row.append(cell(*by_metric.loc[m, ["mean", "ci_low", "ci_high"]]) if m in by_metric.index else "-")
             rows.append(row)
-        parts += [f"{h} {ENV_TITLE.get(env, env)}: {SPLIT_TITLE.get(split, split)} (`{split}`)", "",
+        parts += [f"{h} {env_title(env)}: {SPLIT_TITLE.get(split, split)} (`{split}`)", "",
                   markdown_table(headers, rows), ""]
     return "\n".join(parts)

@@ -23,10 +23,11 @@ so it loads with ``torch.load(weights_only=True)``: ``experiment``, ``env``, ``a
 ``"counters"``; ``checkpoint_identity`` reads either. ``capcli evaluate`` and a resume by ``capcli train``
 refuse a checkpoint whose identity is not its folder's (``checkpoint_mismatch``).
 
-The config digest leaves out the keys that may differ between two invocations of the same run
-without changing its result (``force``, ``extend``, ``sweep_keys``, ``store``, ``device``, ``torch_threads``,
-``algo.checkpoint_every``) and the free-text ``experiment.description``. No torch here: the light
-commands (runs, report) import this.
+The config digest leaves out the keys the schema marks incidental in generation 1 (``force``, ``extend``,
+``sweep_keys``, ``store``, ``device``, ``torch_threads``, ``algo.checkpoint_every``, the free-text
+``experiment.description``; see ``capcli.schema.INCIDENTAL``): later marks leave the digest alone, so every
+store's files keep verifying.
+No torch here: the light commands (runs, report) import this.
 """
 
 from __future__ import annotations
@@ -38,15 +39,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from capcli.schema import DIGEST_GENERATION, incidental_paths
 from capcli.store.runs import RunDir
 
-INCIDENTAL_KEYS = ("force", "extend", "sweep_keys", "store", "device", "torch_threads")
-"""Top-level config keys that never change what a run trains (sweep.py's config diff skips them too)."""
-INCIDENTAL_PATHS = ("algo.checkpoint_every",)
-"""Nested keys that never change what a run trains: when latest.pt is written (a resume is exact from any
-update boundary). Skipped by the config diff and the digest."""
+DIGEST_EXCLUDED: tuple[str, ...] = incidental_paths(DIGEST_GENERATION)
+"""What the digest leaves out: top-level keys and ``group.key`` paths (the schema's generation-1 marks)."""
+INCIDENTAL_KEYS = tuple(p for p in DIGEST_EXCLUDED if "." not in p)
+INCIDENTAL_PATHS = tuple(p for p in DIGEST_EXCLUDED if "." in p)
 NOTE_PATHS = ("experiment.description",)
-"""Free text, left out of the digest (the config diff still shows it)."""
+"""Free text among them (older code reads this name)."""
 IDENTITY_KEYS = ("experiment", "env", "arch", "seed", "steps", "config_sha256")
 """What a checkpoint's ``"identity"`` holds."""
 EPISODE_IDENTITY_KEYS = ("experiment", "env", "arch", "seed")
@@ -71,7 +72,7 @@ def config_digest(config: Any) -> str:
     value = _canonical(config)
     if isinstance(value, dict):
         value = {k: v for k, v in value.items() if k not in INCIDENTAL_KEYS}
-        for path in INCIDENTAL_PATHS + NOTE_PATHS:
+        for path in INCIDENTAL_PATHS:
             group, key = path.split(".")
             if isinstance(value.get(group), dict):
                 value[group] = {k: v for k, v in value[group].items() if k != key}

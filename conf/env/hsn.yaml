@@ -1,5 +1,5 @@
 # Heterogeneous sensor network (MARBLER / Robotarium). Capability: sensing radius.
-# Every other setting: capcli.orchestration.schema.EnvConfig's defaults.
+# Every other setting: capcli.schema.EnvConfig's defaults.
 name: hsn
 # The study's budget (capcli.study.PAPER_TOTAL_STEPS), spelled here because experiment=paper reads it
 # by interpolation, before the schema fills it in.

@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from capcli.specs import GENERIC_WORLD, Scene
+
 ZONE_COLOURS = {
     "lumber depot": (0.55, 0.35, 0.15),
     "concrete depot": (0.55, 0.55, 0.6),
@@ -21,17 +23,31 @@ ROBOT_COLOUR = (0.12, 0.45, 0.85)
 ROBOT_RADIUS = 0.05
 
 
+def scene_of(env: str) -> Scene:
+    """How ``env``'s robots are drawn (its spec's ``scene``); the generic drawing (positions and ids) for an env
+    the registry does not know, never another env's."""
+    from capcli import registry
+
+    spec = registry.find_env(env)
+    return spec.scene if spec is not None else Scene()
+
+
 def world_for(env: str, world: dict[str, Any] | None) -> dict[str, Any]:
-    """The file's own ``world``, or (older files) the env's geometry from ``capcli.envs.world``."""
+    """The file's own ``world``, or (older files) the env's geometry from ``capcli.envs.world``; the generic
+    square for an env the registry does not know."""
     if world:
         return world
+    from capcli import registry
+
+    if registry.find_env(env) is None:
+        return dict(GENERIC_WORLD)
     from capcli.envs.world import world_geometry
 
-    return world_geometry(env if env in ("hsn", "hmt") else "hsn")
+    return world_geometry(env)
 
 
 def robot_colour(env: str, load: Sequence[float]) -> tuple[float, float, float]:
-    if env == "hmt" and len(load) >= 2 and max(load) > 0:
+    if scene_of(env).load_colours and len(load) >= 2 and max(load) > 0:
         return LOAD_COLOURS[int(load[1] > load[0])]
     return ROBOT_COLOUR
 
@@ -67,9 +83,10 @@ class SceneFrames:
         _colour(self.label.color, (0.1, 0.1, 0.1), 1.0)
 
         self.robots = self.update.entities.add(id="robots", frame_id="world")
+        disc = scene_of(env).disc_capability
         self.discs = (
-            [_disc(self.robots, (0.0, 0.0), float(c[0]), ROBOT_COLOUR, 0.15, 0.004) for c in capabilities]
-            if env == "hsn"
+            [_disc(self.robots, (0.0, 0.0), float(c[disc]), ROBOT_COLOUR, 0.15, 0.004) for c in capabilities]
+            if disc is not None
             else []
         )
         self.spheres, self.texts = [], []
