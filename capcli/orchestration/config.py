@@ -181,7 +181,11 @@ def describe_config_error(err: BaseException, user_dirs: Sequence[Path] = ()) ->
             if line not in parts:
                 parts.append(line)
         seen = seen.__cause__ or seen.__context__
-    hints = "; ".join(f"{g}: {', '.join(group_options(g, user_dirs))}" for g in GROUPS)
+    from capcli import registry
+
+    plugin = {"arch": list(registry.archs(installed=False)), "env": list(registry.envs(installed=False))}
+    hints = "; ".join(f"{g}: {', '.join(sorted(set(group_options(g, user_dirs)) | set(plugin.get(g, []))))}"
+                      for g in GROUPS)
     return (
         f"bad configuration: {' '.join(parts)}\n"
         f"valid group options: {hints}. Keys and types: capcli/schema.py; "

@@ -1,0 +1,57 @@
+"""The worked example of docs/extending.md (``examples/capcli-plugin-example``, installed by .ci/run): its
+``ca_attn`` architecture and ``hsn_speed`` env through train -> evaluate -> report -> replay at the smoke budget,
+through the CLI, and ``ca_attn`` on capcli's own HSN."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from capcli.cli import app
+
+pytest.importorskip("capcli_plugin_example", reason="pip install -e examples/capcli-plugin-example")
+
+runner = CliRunner()
+SMOKE = ["experiment=smoke", "algo.total_steps=128", "algo.num_envs=4", "algo.num_steps=32",
+         "algo.checkpoint_every=128"]
+
+
+def _ok(*args: str) -> str:
+    result = runner.invoke(app, list(args))
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+def test_train_evaluate_report_replay_a_plugin_arch_on_a_plugin_env(tmp_path: Path) -> None:
+    store = str(tmp_path / "runs")
+    # docs/extending.md, step 3
+    _ok("train", *SMOKE, "env=hsn_speed,hsn", "arch=ca_attn,ca_cc_gnn", "arch.hidden=16", "--store", store)
+    run = tmp_path / "runs/smoke/hsn_speed/ca_attn/seed_0"
+    record = json.loads((run / "run.json").read_text())
+    assert record["status"] == "done"
+    assert record["plugins"]["archs"] == {"name": "ca_attn", "module": "capcli_plugin_example.specs",
+                                          "version": "0.1.0"}
+    assert record["plugins"]["envs"]["name"] == "hsn_speed"
+    for split in ("new-robots", "new-teams"):
+        _ok("evaluate", "--split", split, "--teams", "2", "--episodes", "1", "--steps", "first", "--store", store)
+    assert (run / "eval/new-robots.mcap").is_file()
+    assert (tmp_path / "runs/smoke/hsn/ca_attn/seed_0/eval/new-teams.mcap").is_file()  # ca_attn on the built-in hsn
+    _ok("report", "--store", store)
+    summary = (tmp_path / "runs/smoke/report/summary.md").read_text()
+    assert "HSN-speed" in summary and "CA+CC(Attn)" in summary and "pairwise overlap" in summary
+    _ok("replay", str(run), "--split", "new-robots", "--out", str(tmp_path / "speed.png"))
+    assert (tmp_path / "speed.png").stat().st_size > 0
+
+
+def test_a_plugins_own_settings_are_checked_at_composition(tmp_path: Path) -> None:
+    from capcli.orchestration.config import compose
+
+    cfg = compose(["arch=ca_attn", "arch.heads=4", "arch.hidden=32"])
+    assert type(cfg.arch).__name__ == "AttnConfig" and cfg.arch.heads == 4
+    bad = runner.invoke(app, ["train", "experiment=smoke", "arch=ca_attn", "arch.heads=3",
+                              "--store", str(tmp_path / "runs")])
+    assert bad.exit_code == 2 and "arch.heads must be >= 1 and divide arch.hidden=64" in bad.output
+    assert not (tmp_path / "runs" / "smoke").exists()
