@@ -138,7 +138,7 @@ def test_the_study_vocabulary_is_what_the_code_uses():
     from capcli.policies import ARCHS
     from capcli.report import spec
 
-    assert tuple(ARCHS)[:5] == study.ARCHS == spec.ARCH_ORDER
+    assert tuple(ARCHS) == study.ARCHS == spec.ARCH_ORDER
     assert tuple(a for a, s in ARCHS.items() if s.uses_ids) == study.ID_ARCHS == spec.ID_ARCHS
     assert SPLITS == study.SPLITS == spec.SPLITS and DEFAULT_SIZES == study.TEAM_SIZES
     for env in study.ENVS:

@@ -15,6 +15,17 @@ from capcli.cli import app
 pytest.importorskip("capcli_plugin_example", reason="pip install -e examples/capcli-plugin-example")
 
 runner = CliRunner()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _forget_the_plugins():
+    """The plugins this module loads leave the registry with it, so later tests see capcli's own only."""
+    from capcli import registry
+
+    yield
+    for kind, name in (("archs", "ca_attn"), ("envs", "hsn_speed")):
+        registry.remove(kind, name)
+    registry._LOADED.clear()
 SMOKE = ["experiment=smoke", "algo.total_steps=128", "algo.num_envs=4", "algo.num_steps=32",
          "algo.checkpoint_every=128"]
 

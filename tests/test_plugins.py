@@ -49,6 +49,7 @@ SPEC = ArchSpec("three_logits", "Three", "#123456", Inputs.CAPABILITY, False, bu
 def entry_points(monkeypatch, tmp_path):
     """Installs fake entry points (group, name, module source) and forgets them afterwards."""
     installed: list[EntryPoint] = []
+    registry._LOADED.clear()  # what earlier tests loaded is looked at again, with these entry points
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setattr(plugins, "entry_points", lambda kind: [e for e in installed if e.group == plugins.GROUPS[kind]])
 

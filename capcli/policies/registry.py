@@ -15,40 +15,8 @@ from capcli import registry
 from capcli.policies.critic import CentralCritic
 from capcli.specs import ArchSpec, resolve
 
-
-class _Archs(dict):
-    """``ARCHS``: name -> spec of every architecture registered so far (capcli's first), read live so a plugin
-    registered after import is in it too."""
-
-    def _now(self) -> dict[str, ArchSpec]:
-        return registry.archs(installed=False)
-
-    def __getitem__(self, key: str) -> ArchSpec:
-        return self._now()[key]
-
-    def __contains__(self, key: object) -> bool:
-        return key in self._now()
-
-    def __iter__(self):
-        return iter(self._now())
-
-    def __len__(self) -> int:
-        return len(self._now())
-
-    def keys(self):
-        return self._now().keys()
-
-    def values(self):
-        return self._now().values()
-
-    def items(self):
-        return self._now().items()
-
-    def get(self, key: str, default: Any = None) -> Any:
-        return self._now().get(key, default)
-
-
-ARCHS: dict[str, ArchSpec] = _Archs()
+ARCHS: dict[str, ArchSpec] = {spec.name: spec for spec in registry.BUILTIN_ARCHS}
+"""capcli's own architectures, in the study's order; ``get_arch`` answers for a plugin's too."""
 
 
 def get_arch(arch: str) -> ArchSpec:

@@ -95,7 +95,19 @@ def revision(record: dict) -> str:
 
 
 def setup_keys(frame: pd.DataFrame) -> list[str]:
-    return [c for c in frame.columns if "." in c and c.split(".")[0] in SETUP_GROUPS]
+    """The setup columns every run of ``frame`` shares: those of the schema's groups, less an architecture's
+    own settings (``own_arch_keys``), which only its runs have."""
+    own = set(own_arch_keys(frame))
+    return [c for c in frame.columns if "." in c and c.split(".")[0] in SETUP_GROUPS and c not in own]
+
+
+def own_arch_keys(frame: pd.DataFrame) -> list[str]:
+    """``arch.*`` columns that are not capcli's common arch settings: a plugin architecture's hyper-parameters
+    (its config class's fields), compared among that architecture's runs only."""
+    from capcli.schema import ArchConfig
+
+    common = {f"arch.{f.name}" for f in dataclasses.fields(ArchConfig)}
+    return [c for c in frame.columns if c.startswith("arch.") and c not in common]
 
 
 def _differences(frame: pd.DataFrame, keys: list[str], label: str) -> list[str]:
@@ -116,9 +128,15 @@ def check_setups(frame: pd.DataFrame, experiment: str, compare: Sequence[str] = 
     problems, keys = [], set()
     for env, runs in frame.groupby("env", sort=True):
         differing = [k for k in setup_keys(runs) if k not in compare and runs[k].astype(str).nunique() > 1]
+        diffs = _differences(runs, differing, "run")
+        for arch, own in runs.groupby("arch", sort=True):  # an arch's own settings, among its runs only
+            mine = [k for k in own_arch_keys(own) if k not in compare and own[k].notna().any()
+                    and own[k].astype(str).nunique() > 1]
+            differing += mine
+            diffs += [f"{arch} {d}" for d in _differences(own, mine, "run")]
         keys.update(differing)
-        if differing:
-            problems.append(f"{env}: " + "; ".join(_differences(runs, differing, "run")))
+        if diffs:
+            problems.append(f"{env}: " + "; ".join(diffs))
     if problems:
         named = ",".join(sorted(keys | set(compare)))
         raise UserError(

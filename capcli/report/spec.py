@@ -98,12 +98,18 @@ COMMON_METRICS: tuple[Metric, ...] = (
 )
 
 
+def _env_metrics(spec) -> tuple[Metric, ...]:
+    return tuple(Metric(m.column, m.label, spec.name, m.scale, m.higher_is_better) for m in spec.metrics)
+
+
 def metrics() -> tuple[Metric, ...]:
-    """Every metric: the common ones, then each registered env's (capcli's first)."""
-    out = list(COMMON_METRICS)
+    """Every metric column once: the common ones, then each registered env's (capcli's first; a column two envs
+    share, as a plugin reusing HSN's metrics does, is listed by the first)."""
+    out = {m.column: m for m in COMMON_METRICS}
     for env in registry.envs(installed=False).values():
-        out += [Metric(m.column, m.label, env.name, m.scale, m.higher_is_better) for m in env.metrics]
-    return tuple(out)
+        for m in _env_metrics(env):
+            out.setdefault(m.column, m)
+    return tuple(out.values())
 
 
 METRICS: tuple[Metric, ...] = metrics()
@@ -117,7 +123,9 @@ def metric(column: str) -> Metric:
 
 
 def env_metrics(env: str) -> tuple[Metric, ...]:
-    return tuple(m for m in metrics() if m.env in (None, env))
+    """The common metrics and ``env``'s own (labelled with ``env``)."""
+    spec = registry.envs(installed=False).get(env)
+    return COMMON_METRICS + (_env_metrics(spec) if spec is not None else ())
 
 
 class Series(NamedTuple):
