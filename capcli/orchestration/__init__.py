@@ -1,6 +1,7 @@
-"""Orchestration of ``capcli train``: the typed config (``schema``), its Hydra composition
-(``config``), the sweep and its jobs (``sweep``), and what people see while it runs (``progress``).
+"""Orchestration of ``capcli train``: the Hydra composition of the typed config (``config``; the schema itself
+is the leaf ``capcli.schema``), the sweep and its jobs (``sweep``), and what people see while it runs
+(``progress``).
 
-It drives the trainer, the store and the envs; nothing below it imports it except for the
-typed config (``schema``), which the trainer receives.
+It drives the trainer, the store and the envs; nothing below it imports it (``orchestration.schema`` only
+re-exports ``capcli.schema`` for older code).
 """
