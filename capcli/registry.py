@@ -117,7 +117,7 @@ def register(kind: str, spec: ArchSpec | EnvSpec) -> None:
     what = "architecture" if kind == "archs" else "env"
     if spec.name in own:
         raise plugins.PluginError(f"plugin {spec.source}: its {what} {spec.name!r} clashes with capcli's own "
-                                  f"{what} of that name; give it another name")
+                                  f"{what} {spec.name!r}; give it another name")
     old = table.get(spec.name)
     if old is not None and old.source != spec.source:
         raise plugins.PluginError(f"plugin {spec.source}: its {what} {spec.name!r} clashes with the one from "
