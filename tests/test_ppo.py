@@ -151,8 +151,9 @@ def test_resume_refuses_another_setup(tmp_path):
 
 
 def test_bad_settings_are_named(tmp_path):
-    with pytest.raises(ValueError, match="'gae' or 'nstep'"):
+    with pytest.raises(UserError, match="algo.advantage must be one of \\['gae', 'nstep'\\]"):  # at composition now
         train(tiny(total_steps=128, advantage="td"), RunDir(tmp_path / "a"))
+    assert not (tmp_path / "a").exists()
     with pytest.raises(UserError, match="algo.num_minibatches must be >= 1, got 0"):  # at composition now
         train(tiny(total_steps=128, num_minibatches=0), RunDir(tmp_path / "d"))
     assert not (tmp_path / "d").exists()

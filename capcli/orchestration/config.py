@@ -124,13 +124,14 @@ def to_train_config(cfg: DictConfig | dict[str, Any]) -> TrainConfig:
     """A composed (or loaded) config as the typed ``TrainConfig``; the ``hydra`` node is dropped. The ``arch``
     node is typed by its architecture's config class (``capcli.schema.arch_config_class``), so an
     architecture's own hyper-parameters are checked too; ``ValueError`` for an unknown architecture."""
+    from capcli import registry
     from capcli.schema import ArchConfig, arch_config_class
 
     node = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
     node = OmegaConf.masked_copy(node, [k for k in node.keys() if k != "hydra"])
     name = OmegaConf.select(node, "arch.name", default=None)
     schema = OmegaConf.structured(TrainConfig)
-    if isinstance(name, str):
+    if isinstance(name, str) and registry.find_arch(name) is not None:  # else __post_init__ names the problem
         cls = arch_config_class(name)
         if cls is not ArchConfig:  # the class's defaults under the node's values; capcli's own keep the schema
             schema.arch = OmegaConf.structured(cls(name=name))
