@@ -298,7 +298,7 @@ class RunDir:
 
         ``StoredYamlError`` (a ``UserError`` naming config.yaml) when it cannot be read, is empty, too large, an
         alias bomb, not a mapping, or holds a value of the wrong type for a key the schema knows."""
-        from capcli.orchestration.schema import config_type_problem
+        from capcli.schema import config_type_problem
         from capcli.store.stored_yaml import StoredYamlError, load_mapping
 
         fix = f"retrain run {self.name} with `capcli train --force` (it writes a new config.yaml)"
