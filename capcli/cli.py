@@ -292,6 +292,9 @@ def evaluate(
     steps: str = typer.Option("all", "--steps", help="Per-step /state for: all episodes, first (of each team), none. "
                               "Summaries are always complete; first writes ~10x faster."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing episode files."),
+    comm_radius: Optional[str] = typer.Option(
+        None, "--comm-radius", help="Evaluate at this communication radius (m, or 'full') instead of each run's own, "
+        "into eval/<split>@comm_radius=R.mcap; `report --compare` shows it beside the split."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
     from capcli.evaluation import EvalOptions, evaluate_store
@@ -299,7 +302,7 @@ def evaluate(
     options = EvalOptions(
         split=split, store=store, experiment=experiment, env=env, arch=arch,
         sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
-        stochastic=stochastic, scene=scene, steps=steps, force=force,
+        stochastic=stochastic, scene=scene, steps=steps, force=force, comm_radius=comm_radius,
     )
     if evaluate_store(options) != 0:
         raise typer.Exit(1)

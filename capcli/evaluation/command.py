@@ -53,6 +53,24 @@ class EvalOptions:
     device: str = "cpu"
     threads: int = 1
     """Torch threads while evaluating: these small batched ops run fastest on one (see the note)."""
+    comm_radius: str | None = None
+    """Evaluate at this communication radius instead of the run's own ("full": all pairs), into
+    ``eval/<split>@comm_radius=R.mcap`` beside the split's own file: a policy trained on one graph, tested on
+    another. None: the radius each run was trained with."""
+
+    @property
+    def radius(self) -> float | None | str:
+        """``comm_radius`` parsed: a float, None (all pairs) or "as-trained"."""
+        if self.comm_radius is None:
+            return "as-trained"
+        return None if self.comm_radius == "full" else float(self.comm_radius)
+
+    @property
+    def file_split(self) -> str:
+        """The episode file's stem: the split, with the radius when one is asked (``store.runs.eval_name``)."""
+        from capcli.store.runs import eval_name
+
+        return eval_name(self.split, self.radius)
 
 
 @dataclass
@@ -86,6 +104,14 @@ def _check(options: EvalOptions) -> list[int] | None:
         raise UserError(f"unknown --scene {options.scene!r}; expected one of {', '.join(SCENES)}")
     if options.steps not in SCENES:
         raise UserError(f"unknown --steps {options.steps!r}; expected one of {', '.join(SCENES)}")
+    if options.comm_radius is not None and options.comm_radius != "full":
+        try:
+            radius = float(options.comm_radius)
+        except ValueError:
+            radius = math.nan
+        if not (math.isfinite(radius) and radius > 0):
+            raise UserError(f"--comm-radius {options.comm_radius}: give a distance in metres > 0 (e.g. 0.6), or "
+                            "'full' for all pairs")
     if options.teams < 1 or options.episodes < 1:
         raise UserError(f"--teams and --episodes must be >= 1, got {options.teams} and {options.episodes}")
     sizes = list(options.sizes) if options.sizes else list(study.TEAM_SIZES[options.split])
@@ -149,14 +175,18 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
         "teams": {str(s): {"capabilities": t.capabilities.tolist(), "ids": t.ids.tolist()} for s, t in teams.items()},
         "new_robots": registry.get_env(run.env).new_robots_text,
     }
-    path = run.eval_path(options.split)
+    comm_radius = env_cfg.get("comm_radius")
+    if options.radius != "as-trained":
+        comm_radius = options.radius
+        metadata["eval_overrides"] = {"env.comm_radius": comm_radius}
+    path = run.eval_path(options.file_split)
     returns: list[float] = []
     with EpisodeWriter(path, metadata, step_seconds=world["step_seconds"]) as writer:
         for size in sizes:
             team = teams[size].repeat_interleave(options.episodes).to(device)
             seed = env_seed(options.split_seed, options.split, size)
             env = make_env(run.env, team.num_envs, size, variant=env_cfg.get("variant", "paper"), seed=seed,
-                           device=device, comm_radius=env_cfg.get("comm_radius"), safety=env_cfg.get("safety", True),
+                           device=device, comm_radius=comm_radius, safety=env_cfg.get("safety", True),
                            eval_penalty=True)
             generator = None
             if options.stochastic:
@@ -276,12 +306,12 @@ def evaluate_store(options: EvalOptions) -> int:
         elif reason is not None:
             say(f"skip {run.name}: {reason}")
             outcomes.append(Outcome(run.name, "skipped", note=reason))
-        elif run.eval_path(options.split).exists() and not options.force:
-            if stale := _stale(run, run.eval_path(options.split)):
-                say(f"re-evaluate {run.name}: {run.eval_path(options.split)}: {stale}")
+        elif run.eval_path(options.file_split).exists() and not options.force:
+            if stale := _stale(run, run.eval_path(options.file_split)):
+                say(f"re-evaluate {run.name}: {run.eval_path(options.file_split)}: {stale}")
                 todo.append(run)
             else:
-                outcomes.append(_kept(run.name, run.eval_path(options.split), say))
+                outcomes.append(_kept(run.name, run.eval_path(options.file_split), say))
         else:
             todo.append(run)
     if (
@@ -322,7 +352,7 @@ def evaluate_store(options: EvalOptions) -> int:
                 outcomes.append(outcome)
     finally:
         torch.set_num_threads(threads)
-    _print_table(options.split, outcomes, options.store)
+    _print_table(options.file_split, outcomes, options.store)
     return 1 if any(o.status == "failed" for o in outcomes) else 0
 
 
@@ -334,8 +364,8 @@ def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: di
 
     try:
         run.check_no_links()  # again, now that it is about to be written
-        with run.eval_lock(options.split):
-            path = run.eval_path(options.split)
+        with run.eval_lock(options.file_split):
+            path = run.eval_path(options.file_split)
             if path.exists() and not options.force and not _stale(run, path):  # written while we waited
                 return _kept(run.name, path, say)
             return evaluate_run(run, options, sizes, teams, on_size)

@@ -33,7 +33,7 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     out = Path(out) if out is not None else store / name / "report"
     out.mkdir(parents=True, exist_ok=True)  # a read-only store says so first; the CLI removes it on refusal
 
-    data = load.load_store(store, name)
+    data = load.load_store(store, name, variants=bool(compare))
     # refused before anything is written: unvouched runs and files, mixed setups and evaluation settings
     if compare:  # a key that cannot be compared is the first thing to say
         from capcli.report.compare import check_keys

@@ -22,7 +22,7 @@ import pandas as pd
 
 from capcli.errors import UserError
 from capcli.report import spec
-from capcli.report.spec import ENV_TITLE, SPLIT_TITLE, arch_label, env_metrics
+from capcli.report.spec import ENV_TITLE, arch_label, env_metrics, split_order, split_title
 from capcli.report.tables import markdown_table
 
 ALPHA = 0.05
@@ -51,7 +51,14 @@ def parse_keys(text: str) -> tuple[str, ...]:
 
 
 def _value(setups: pd.DataFrame, key: str) -> pd.Series:
-    return setups["arch"] if key in ("arch", "arch.name") else setups[key]
+    """The key's value in each run, as text: a null (``env.comm_radius: null``, read as NaN) is ``null``."""
+    return setups["arch"] if key in ("arch", "arch.name") else setups[key].map(_text)
+
+
+def _text(value: object) -> str:
+    if value is None or (isinstance(value, float) and value != value):
+        return "null"
+    return str(value)
 
 
 def check_keys(setups: pd.DataFrame, keys: Sequence[str]) -> None:
@@ -80,7 +87,7 @@ def resolve_groups(setups: pd.DataFrame, keys: Sequence[str]) -> Groups:
     settings = [k for k in keys if k not in ("arch", "arch.name")]
     of_run, values, arch = {}, {}, {}
     for _, row in setups.iterrows():
-        setting = {k: str(row[k]) for k in settings}
+        setting = {k: _text(row[k]) for k in settings}
         label = SEPARATOR.join([arch_label(row["arch"]), *(f"{k}={v}" for k, v in setting.items())])
         of_run[row["run"]] = label
         values[label] = {**({"arch": row["arch"]} if by_arch else {}), **setting}
@@ -184,7 +191,7 @@ def render_comparisons(table: pd.DataFrame) -> str:
                  f"{r.p_improvement:.2f} [{r.p_improvement_low:.2f}, {r.p_improvement_high:.2f}]",
                  f"{r.p_a_better:.3g} / {r.p_b_better:.3g}", f"{r.p_a_better_holm:.3g} / {r.p_b_better_holm:.3g}",
                  f"{r.seeds_a} / {r.seeds_b}", r.verdict] for r in part.itertuples()]
-        blocks.append(f"### {ENV_TITLE.get(env, env)}, {SPLIT_TITLE.get(split, split)} (team sizes "
+        blocks.append(f"### {ENV_TITLE.get(env, env)}, {split_title(split)} (team sizes "
                       f"{part['sizes'].iloc[0]})\n\n" + markdown_table(
                           ["metric", "A", "B", "mean A vs B", "P(A better) [95% CI]", "p A better / B better",
                            "Holm", "seeds", "verdict"], rows))
@@ -193,7 +200,8 @@ def render_comparisons(table: pd.DataFrame) -> str:
 
 def _in_order(summary: pd.DataFrame, groups: Groups) -> pd.DataFrame:
     """env, split (the study's order), team size, group (``groups.order``), metric (the spec's order)."""
-    ranks = {"split": {s: i for i, s in enumerate(spec.SPLITS)}, "arch": {g: i for i, g in enumerate(groups.order)},
+    splits = split_order(summary["split"].unique())
+    ranks = {"split": {s: i for i, s in enumerate(splits)}, "arch": {g: i for i, g in enumerate(groups.order)},
              "metric": {m.column: i for i, m in enumerate(spec.METRICS)}}
     ranked = summary.assign(**{f"_{c}": summary[c].map(r) for c, r in ranks.items()})
     columns = ["env", "_split", "team_size", "_arch", "_metric"]
@@ -220,6 +228,7 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
     from capcli.report import figures, stats, tables
     from capcli.report.diagnose import one_material_runs
     from capcli.report.document import command_line
+    from capcli.report.radius import own_radius, radius_figures, radius_points
     from capcli.store.atomic import atomic_write_text
 
     start = time.perf_counter()
@@ -236,6 +245,9 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
     with group_styles(groups):
         tables.write_tables(episodes, summary, out)
         figs = figures.write_figures(episodes, curves, out, workers=1)
+        points = radius_points(scores, own_radius(data.setups, groups.of_run))
+        if not points.empty:
+            figs += radius_figures(points, groups.order, out)
     table = comparisons(scores, groups)
     tables.write_parquet(table, out / "comparisons.parquet")
     atomic_write_text(out / "comparisons.csv", table.to_csv(index=False))
@@ -253,6 +265,10 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
         *(f"- {caveat}" for caveat in data.caveats), "",
         "Everything but the compared keys is the same in every run (the report refuses otherwise). The paper's "
         "claims are not judged here: run `capcli report` without `--compare` on an experiment of one setup.", "",
+        *([] if points.empty else [
+            "A split named `<split>@comm_radius=R` holds the same teams and starts as `<split>`, evaluated at "
+            "communication radius R (`capcli evaluate --comm-radius R`); the plain split is each run at the radius "
+            "it was trained with (its `env.comm_radius`, `null` = all pairs).", ""]),
         "## The groups", "", render_groups(groups, data.status), "",
         "## Which setting is better", "",
         f"For every pair of settings, per env, split and metric: the mean over seeds of each (seed score = mean "

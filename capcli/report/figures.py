@@ -28,14 +28,14 @@ from matplotlib.patches import Patch
 
 from capcli.report.spec import (
     ENVS,
-    SPLIT_TITLE,
-    SPLITS,
     arch_colour,
     arch_label,
     arch_sort_key,
     box_metrics,
     by_step,
     env_title,
+    split_order,
+    split_title,
 )
 from capcli.report.spec import metric as metric_spec
 from capcli.report.stats import StepCurve, series_matrix, step_curves
@@ -63,23 +63,24 @@ def _archs(values) -> list[str]:
 MARGIN = dict(left=0.95, right=0.2, bottom=0.55, top=0.95)  # inches; top holds title + legend
 
 
-def _grid(rows: int, cols: int, hspace: float = 0.45):
+def _grid(rows: int, cols: int, hspace: float = 0.45, legend_rows: int = 1):
     """A fixed-margin grid (tight_layout costs more than drawing the figure, on every figure)."""
     # At least ~7.5 in wide, so that the legend of five archs fits above a single column.
     width = max(PANEL[0] * cols, 6.3) + MARGIN["left"] + MARGIN["right"]
-    height = PANEL[1] * rows + MARGIN["bottom"] + MARGIN["top"]
+    top = MARGIN["top"] + 0.25 * (legend_rows - 1)
+    height = PANEL[1] * rows + MARGIN["bottom"] + top
     fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
     fig.subplots_adjust(left=MARGIN["left"] / width, right=1 - MARGIN["right"] / width,
-                        bottom=MARGIN["bottom"] / height, top=1 - MARGIN["top"] / height,
+                        bottom=MARGIN["bottom"] / height, top=1 - top / height,
                         wspace=0.4, hspace=hspace)
     return fig, axes
 
 
-def _finish(fig, archs: list[str], path: Path, title: str) -> None:
+def _finish(fig, archs: list[str], path: Path, title: str, ncol: int | None = None) -> None:
     handles = [Patch(facecolor=arch_colour(a), edgecolor="black", label=arch_label(a)) for a in archs]
     height = fig.get_figheight()
     fig.suptitle(title, fontsize=12, y=1 - 0.12 / height, va="top")
-    fig.legend(handles=handles, loc="upper center", ncol=len(handles), frameon=False,
+    fig.legend(handles=handles, loc="upper center", ncol=ncol or len(handles), frameon=False,
                bbox_to_anchor=(0.5, 1 - 0.4 / height), fontsize=9)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
@@ -164,7 +165,7 @@ def box_figure(episodes: pd.DataFrame, env: str, split: str, path: Path) -> Figu
             _box_panel(ax, at_size, metric, archs)
             if r == 0:
                 ax.set_title(f"{size} robots", fontsize=10)
-    title = f"{env_title(env)}: {SPLIT_TITLE.get(split, split)}"
+    title = f"{env_title(env)}: {split_title(split)}"
     _finish(fig, archs, path, title)
     caption = (f"{title}: " + ", ".join(metric_spec(m).label for m in metrics) +
                " per architecture and team size (boxes over all episodes of all seeds; dot = mean).")
@@ -232,7 +233,7 @@ def by_step_figure(curves: dict[str, dict[tuple, StepCurve]], env: str, split: s
             ax.grid(alpha=0.3)
             if r == 0 or one_size:
                 ax.set_title(f"{size} robots", fontsize=10)
-    title = f"{env_title(env)}: {SPLIT_TITLE.get(split, split)}, by step"
+    title = f"{env_title(env)}: {split_title(split)}, by step"
     _finish(fig, archs, path, title)
     caption = (f"{title}: " + ", ".join(s.label for s in series) +
                " (line: mean over seeds of the per-seed mean over episodes; band: 95% bootstrap CI over seeds).")
@@ -308,7 +309,7 @@ def write_figures(episodes: pd.DataFrame, curves: pd.DataFrame, out: Path, worke
         splits = set(slim["split"].unique())
         for env in sorted(slim["env"].unique()):
             step = env_step_curves(episodes, env)
-            for split in [s for s in SPLITS if s in splits]:
+            for split in split_order(splits):
                 if split != "train":  # the training teams' boxes are train_teams.png
                     part = slim[(slim["env"] == env) & (slim["split"] == split)]
                     tasks.append((box_figure, (part, env, split, out / f"{env}_{split}_boxes.png")))

@@ -13,6 +13,7 @@ are runs trained at different revisions.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from collections.abc import Sequence
@@ -36,7 +37,15 @@ from capcli.report.setup import (
 from capcli.report.spec import ARCH_ORDER, ENVS, SPLITS, applies, arch_sort_key
 from capcli.store.episodes import concat_episode_tables, read_episode_table, read_metadata
 from capcli.store.identity import episode_file_problem
-from capcli.store.runs import RETURN_KEY, STEP_KEY, CorruptRunError, RunDir, episode_key, find_runs
+from capcli.store.runs import (
+    RETURN_KEY,
+    STEP_KEY,
+    CorruptRunError,
+    RunDir,
+    episode_key,
+    find_runs,
+    parse_eval_name,
+)
 from capcli.store.training_log import read_training_log
 
 log = logging.getLogger("capcli.report")
@@ -83,11 +92,13 @@ def resolve_experiment(store: Path, experiment: str | None) -> str:
     raise UserError(f"{store} holds several experiments ({', '.join(names)}); pick one with --experiment NAME")
 
 
-def load_store(store: Path, experiment: str) -> StoreData:
+def load_store(store: Path, experiment: str, variants: bool = False) -> StoreData:
+    """The experiment's runs, episodes, curves and setups. ``variants``: also the episode files evaluated at
+    other env settings (``eval/<split>@comm_radius=R.mcap``), as splits of their own; else they are noted."""
     runs = find_runs(store, experiment=experiment)
     data = StoreData(store, experiment, runs, pd.DataFrame(), pd.DataFrame())
     data.missing += _missing_runs(runs)
-    data.episodes = _read_episode_files(runs, data)
+    data.episodes = _read_episode_files(runs, data, variants)
     data.curves = _read_curves(runs, data)
     data.setups = _read_setups(runs, data)
     data.status = {run.name: run.status for run in runs}
@@ -111,8 +122,8 @@ def _missing_runs(runs: list[RunDir]) -> list[str]:
     return out
 
 
-def _read_episode_files(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
-    jobs = []
+def _read_episode_files(runs: list[RunDir], data: StoreData, variants: bool = False) -> pd.DataFrame:
+    jobs, unread = [], 0
     for run in runs:
         absent = []
         for split in SPLITS:
@@ -120,8 +131,16 @@ def _read_episode_files(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
                 jobs.append((run, split))
             elif applies(run.env, split, run.arch):
                 absent.append(split)
+            others = run.eval_variants(split)
+            if variants:
+                jobs += [(run, name) for name in others]
+            unread += len(others)
         if absent:
             data.missing.append(f"{run.name}: no evaluation of split " + ", ".join(absent))
+    if unread and not variants:
+        data.notes.append(f"{unread} episode file(s) evaluated at another communication radius "
+                          "(eval/<split>@comm_radius=R.mcap) are not in this report; `capcli report --compare "
+                          "env.comm_radius` shows them beside their split")
     tables, evals = [], []
     for (run, split), (kind, result) in zip(jobs, _map(_read_one, jobs)):
         path = run.eval_path(split)
@@ -170,11 +189,26 @@ def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
         per_size = (pc.value_counts(table["team_size"]).to_pylist() if table.num_rows else [])
         facts = {"episodes": table.num_rows, "expected": expected_episodes(metadata),
                  "repaired_from": metadata.get("repaired_from") or None,
-                 "identity_problem": episode_file_problem(run.path, metadata),
+                 "identity_problem": episode_file_problem(run.path, metadata) or _variant_problem(split, metadata),
                  "per_size": {int(v["values"]): int(v["counts"]) for v in per_size}}
         return "ok", (table, {**settings, **facts})
     except Exception as err:  # any failure of one file is that file's, named
         return "error", f"{type(err).__name__}: {err}"
+
+
+def _variant_problem(name: str, metadata: dict) -> str | None:
+    """Why an episode file's name and the env settings its metadata records disagree (a file renamed)."""
+    parsed = parse_eval_name(name)
+    recorded = metadata.get("eval_overrides") or {}
+    if isinstance(recorded, str):  # MCAP metadata holds text: dicts are JSON there
+        try:
+            recorded = json.loads(recorded)
+        except ValueError:
+            recorded = {"unreadable": recorded}
+    if parsed is None or parsed[1] != recorded or parsed[0] != metadata.get("split", parsed[0]):
+        return (f"its name says {name!r}, but it was evaluated on split {metadata.get('split')!r} at "
+                f"{recorded or 'the run’s own settings'}: rename it back or re-evaluate with `capcli evaluate --force`")
+    return None
 
 
 def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:

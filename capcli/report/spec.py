@@ -36,6 +36,30 @@ SPLIT_TITLE: dict[str, str] = {
     "new-robots": "new robots",
     "large-teams": "large teams",
 }
+
+
+def split_title(name: str) -> str:
+    """A split's title; an evaluation variant (``new-teams@comm_radius=0.6``) adds the setting it was run at."""
+    from capcli.store.folder_names import parse_eval_name
+
+    parsed = parse_eval_name(name)
+    if parsed is None or not parsed[1]:
+        return SPLIT_TITLE.get(name, name)
+    split, overrides = parsed
+    radius = overrides["env.comm_radius"]
+    return f"{SPLIT_TITLE.get(split, split)}, evaluated at comm radius {'full' if radius is None else f'{radius:g} m'}"
+
+
+def split_order(names) -> list[str]:
+    """The names of ``names`` in the study's split order, each split followed by its evaluation variants."""
+    from capcli.store.folder_names import parse_eval_name
+
+    names = set(names)
+    base = {n: (parse_eval_name(n) or (n, {}))[0] for n in names}
+    rank = {s: i for i, s in enumerate(SPLITS)}
+    return sorted(names, key=lambda n: (rank.get(base[n], len(rank)), base[n], n != base[n], n))
+
+
 ENVS: tuple[str, ...] = tuple(sorted(study.ENVS))  # the report's order: HMT first, as the paper
 ENV_TITLE: dict[str, str] = {s.name: s.title for s in registry.BUILTIN_ENVS}
 

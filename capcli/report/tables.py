@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from capcli.report.spec import ARCH_ORDER, SPLIT_TITLE, SPLITS, arch_label, env_title, metrics, table_columns
+from capcli.report.spec import ARCH_ORDER, arch_label, env_title, metrics, split_order, split_title, table_columns
 from capcli.store.atomic import atomic_write_bytes, atomic_write_text
 
 
@@ -20,7 +20,8 @@ def _ordered(values: Sequence[str], order: Sequence[str]) -> list[str]:
 
 def study_order(frame: pd.DataFrame) -> pd.DataFrame:
     """Sort by env, split (train first), team size, arch (the fixed order), metric (spec order)."""
-    keys = {"env": None, "split": SPLITS, "team_size": None, "arch": ARCH_ORDER,
+    splits = split_order(frame["split"].unique()) if "split" in frame.columns else []
+    keys = {"env": None, "split": splits, "team_size": None, "arch": ARCH_ORDER,
             "metric": [m.column for m in metrics()]}
     cols, ranks = [], {}
     for col, order in keys.items():
@@ -125,6 +126,6 @@ def summary_markdown(summary: pd.DataFrame, heading_level: int = 2) -> str:
             for m in columns:
                 row.append(cell(*by_metric.loc[m, ["mean", "ci_low", "ci_high"]]) if m in by_metric.index else "-")
             rows.append(row)
-        parts += [f"{h} {env_title(env)}: {SPLIT_TITLE.get(split, split)} (`{split}`)", "",
+        parts += [f"{h} {env_title(env)}: {split_title(split)} (`{split}`)", "",
                   markdown_table(headers, rows), ""]
     return "\n".join(parts)

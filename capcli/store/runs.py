@@ -13,7 +13,6 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import re
 import socket
 import time
 from collections.abc import Iterator
@@ -25,6 +24,13 @@ from typing import Any
 from capcli.errors import UserError
 from capcli.names import SAFE_NAME, check_name  # noqa: F401 (re-exported: the store's naming rule)
 from capcli.store.atomic import atomic_write_json, atomic_write_text
+from capcli.store.folder_names import (  # noqa: F401 (re-exported: the names of the layout's folders and files)
+    EVAL_VARIANT,
+    eval_name,
+    is_setting_name,
+    parse_eval_name,
+    setting_name,
+)
 
 STATUSES = ("running", "interrupted", "done", "failed", "corrupt", "missing")
 RECORDED_STATUSES = ("running", "interrupted", "done", "failed")
@@ -36,39 +42,6 @@ _RECORD_TYPES: dict[str, tuple[type, ...]] = {
     "error": (str,), "traceback": (str,), "pid": (int,), "resumed": (bool,), "started": (str,),
     "finished": (str,), "updated": (str,),
 }
-
-SETTING_VALUE = re.compile(r"[A-Za-z0-9_.+-]{1,40}")
-"""Values spelled out in a setting's folder name; any other value (or too long a name) gives a digest."""
-MAX_SETTING_NAME = 120
-
-
-def setting_name(setting: dict[str, Any]) -> str:
-    """The folder name of a sweep's setting ({dotted key: value}): ``algo.ent_coef=0.05,env.variant=paper``
-    (keys sorted), or ``setting=<sha256[:12]>`` when a value is not a plain word or the name would be long
-    (run.json's ``setting`` then says which values it stands for). '' for no setting. Always holds '=',
-    which no experiment, env or arch name may, so the layout stays unambiguous."""
-    if not setting:
-        return ""
-    parts = [f"{k}={_spelled(v)}" for k, v in sorted(setting.items())]
-    name = ",".join(parts)
-    if len(name) <= MAX_SETTING_NAME and all(SETTING_VALUE.fullmatch(p.split("=", 1)[1]) for p in parts):
-        return name
-    import hashlib
-
-    return "setting=" + hashlib.sha256(json.dumps(setting, sort_keys=True, default=str).encode()).hexdigest()[:12]
-
-
-def _spelled(value: Any) -> str:
-    if isinstance(value, bool):
-        return str(value).lower()
-    if value is None:
-        return "null"
-    return str(value)
-
-
-def is_setting_name(part: str) -> bool:
-    return "=" in part and "/" not in part and not part.startswith(".") and ".." not in part
-
 
 class RunLockedError(UserError):
     """Another live process holds this run."""
@@ -218,7 +191,14 @@ class RunDir:
         return self.train_dir / PROGRESS_CSV
 
     def eval_path(self, split: str) -> Path:
+        """``eval/<split>.mcap``; ``split`` may carry an evaluation variant (``eval_name``)."""
         return self.eval_dir / f"{split}.mcap"
+
+    def eval_variants(self, split: str) -> list[str]:
+        """The names of this run's episode files of ``split`` evaluated at other env settings, sorted."""
+        if not self.eval_dir.is_dir():
+            return []
+        return sorted(p.stem for p in self.eval_dir.glob(f"{split}{EVAL_VARIANT}*.mcap") if parse_eval_name(p.stem))
 
     @property
     def lock_path(self) -> Path:
