@@ -215,6 +215,7 @@ def bench_env(
                                help="A reading in about 10 s: one thread, batch sizes 1 and 1024."),
     vs_vmas: bool = typer.Option(False, "--vs-vmas", help="HSN and HMT against VMAS navigation (4 agents) at "
                                  "each batch size, 1 thread, with the ratios (extra capcli[vmas])."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:<index> or auto (CUDA where there is one)."),
 ) -> None:
     """Env steps per second with random actions, per env and batch size (says up front how long it runs)."""
     from capcli.bench.env import BATCH_SIZES, QUICK, run_env_bench
@@ -228,7 +229,7 @@ def bench_env(
                        batch_sizes=tuple(sizes) if sizes else default_sizes)
         return
     run_env_bench(json_lines=json_lines, seconds=default_seconds if seconds is None else seconds,
-                  batch_sizes=tuple(sizes) if sizes else default_sizes, quick=quick)
+                  batch_sizes=tuple(sizes) if sizes else default_sizes, quick=quick, device=device)
 
 
 @bench_app.command("train")
@@ -295,6 +296,7 @@ def evaluate(
     comm_radius: Optional[str] = typer.Option(
         None, "--comm-radius", help="Evaluate at this communication radius (m, or 'full') instead of each run's own, "
         "into eval/<split>@comm_radius=R.mcap; `report --compare` shows it beside the split."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:<index> or auto (CUDA where there is one)."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
     from capcli.evaluation import EvalOptions, evaluate_store
@@ -302,7 +304,7 @@ def evaluate(
     options = EvalOptions(
         split=split, store=store, experiment=experiment, env=env, arch=arch,
         sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
-        stochastic=stochastic, scene=scene, steps=steps, force=force, comm_radius=comm_radius,
+        stochastic=stochastic, scene=scene, steps=steps, force=force, comm_radius=comm_radius, device=device,
     )
     if evaluate_store(options) != 0:
         raise typer.Exit(1)

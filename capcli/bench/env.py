@@ -9,6 +9,7 @@ import time
 import torch
 
 from capcli.envs import ENV_NAMES, make_env
+from capcli.envs.device import resolve_device
 from capcli.errors import UserError
 
 BATCH_SIZES = (1, 64, 1024, 8192)
@@ -16,16 +17,18 @@ TEAM_SIZE = 4
 _ACTION_POOL = 32  # pre-drawn action tensors, cycled, so the RNG is not timed
 
 
-def measure(name: str, num_envs: int, seconds: float, team_size: int = TEAM_SIZE, windows: int = 5, **options) -> dict:
+def measure(name: str, num_envs: int, seconds: float, team_size: int = TEAM_SIZE, windows: int = 5,
+            device: torch.device | str = "cpu", **options) -> dict:
     """Steps one batch for about ``seconds`` (after a warm-up), resetting finished envs by mask.
 
     The time is split into ``windows``; the best window gives ``env_steps_per_s`` (the timeit
     convention: other processes only ever slow a window down) and the median window
     ``median_env_steps_per_s``.
     """
-    env = make_env(name, num_envs, team_size, seed=0, **options)
+    device = torch.device(device)
+    env = make_env(name, num_envs, team_size, seed=0, device=device, **options)
     g = torch.Generator().manual_seed(0)
-    actions = [torch.randint(0, 5, (num_envs, team_size), generator=g) for _ in range(_ACTION_POOL)]
+    actions = [torch.randint(0, 5, (num_envs, team_size), generator=g).to(device) for _ in range(_ACTION_POOL)]
     for a in actions[:5]:
         env.step(a)
     steps, rates = 0, []
@@ -39,6 +42,8 @@ def measure(name: str, num_envs: int, seconds: float, team_size: int = TEAM_SIZE
                 done = result.done
                 if bool(done.any()):
                     env.reset(mask=done)
+            if device.type == "cuda":  # the clock reads when the kernels are done, not queued
+                torch.cuda.synchronize(device)
             now = time.perf_counter()
             if now >= deadline:
                 break
@@ -54,6 +59,7 @@ def measure(name: str, num_envs: int, seconds: float, team_size: int = TEAM_SIZE
         "us_per_step": round(1e6 / best, 2),
         "median_env_steps_per_s": round(median * num_envs, 1),
         "torch_threads": torch.get_num_threads(),
+        "device": str(device) if device.type == "cpu" else f"{device} ({torch.cuda.get_device_name(device)})",
     }
 
 
@@ -68,9 +74,13 @@ QUICK = {"seconds": 2.0, "batch_sizes": (1, 1024), "threads": (1,)}
 
 
 def run_env_bench(json_lines: bool, seconds: float, batch_sizes: tuple[int, ...] = BATCH_SIZES,
-                  quick: bool = False) -> None:
+                  quick: bool = False, device: str = "cpu") -> None:
     if seconds <= 0:
         raise UserError(f"--seconds must be > 0, got {seconds}")
+    try:
+        where = resolve_device(device)
+    except ValueError as err:
+        raise UserError(f"--device: {err}") from None
     threads_to_try = QUICK["threads"] if quick else _thread_counts()
     rows_total = len(threads_to_try) * len(ENV_NAMES) * len(batch_sizes)
     # said up front, on stderr (the --json lines stay clean): the rows are timed, set-up adds a little
@@ -85,7 +95,7 @@ def run_env_bench(json_lines: bool, seconds: float, batch_sizes: tuple[int, ...]
             torch.set_num_threads(threads)
             for name in ENV_NAMES:
                 for b in batch_sizes:
-                    row = measure(name, b, seconds)
+                    row = measure(name, b, seconds, device=where)
                     rows.append(row)
                     if json_lines:
                         print(json.dumps(row), flush=True)
@@ -93,7 +103,7 @@ def run_env_bench(json_lines: bool, seconds: float, batch_sizes: tuple[int, ...]
         torch.set_num_threads(default)
     if json_lines:
         return
-    print(f"team size {TEAM_SIZE}, random actions, HSN with safety on, {seconds:g} s per row; "
+    print(f"team size {TEAM_SIZE}, random actions, HSN with safety on, on {rows[0]['device']}, {seconds:g} s per row; "
           "best of 5 windows (median in the last column)")
     print(f"{'env':<5}{'B':>6}{'threads':>9}{'env steps/s':>14}{'robot steps/s':>16}{'us/step':>11}{'median/s':>14}")
     for r in rows:

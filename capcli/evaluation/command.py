@@ -112,6 +112,12 @@ def _check(options: EvalOptions) -> list[int] | None:
         if not (math.isfinite(radius) and radius > 0):
             raise UserError(f"--comm-radius {options.comm_radius}: give a distance in metres > 0 (e.g. 0.6), or "
                             "'full' for all pairs")
+    from capcli.envs.device import resolve_device
+
+    try:
+        resolve_device(options.device)
+    except ValueError as err:
+        raise UserError(f"--device: {err}") from None
     if options.teams < 1 or options.episodes < 1:
         raise UserError(f"--teams and --episodes must be >= 1, got {options.teams} and {options.episodes}")
     sizes = list(options.sizes) if options.sizes else list(study.TEAM_SIZES[options.split])
@@ -151,13 +157,14 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
                  on_size: Callable[[int, float], None] = lambda size, ret: None) -> Outcome:
     """Evaluate one finished run on every size of the split and write its episode file."""
     from capcli.envs import make_env
+    from capcli.envs.device import resolve_device
     from capcli.envs.world import world_geometry
     from capcli.evaluation.rollout import rollout, summarise
     from capcli.policies.acting import actor_from_checkpoint
     from capcli.store.episodes import EpisodeWriter
 
     start = time.perf_counter()
-    device = torch.device(options.device)
+    device = resolve_device(options.device)
     cfg = run.config()
     env_cfg = cfg["env"]
     ckpt, digest, identity = _checked_checkpoint(run, cfg, device)

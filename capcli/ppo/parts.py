@@ -13,19 +13,11 @@ from torch import nn
 
 from capcli.envs import make_env
 from capcli.envs.api import Env
+from capcli.envs.device import resolve_device  # noqa: F401 (the trainer's name for it)
 from capcli.envs.teams import TeamResampler
 from capcli.policies import get_arch, make_critic
 from capcli.policies.registry import build_actor
 from capcli.schema import ADVANTAGES, AlgoConfig, TrainConfig
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for, but CUDA is not available here; use device=cpu or device=auto")
-    return device
 
 
 def check_algo(algo: AlgoConfig) -> None:
