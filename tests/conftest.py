@@ -16,3 +16,4 @@ def store(tmp_path):
     """An empty result store root."""
     root = tmp_path / "store"
     return root
+
