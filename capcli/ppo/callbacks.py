@@ -28,12 +28,25 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
-if TYPE_CHECKING:  # the trainer's types, for the annotations only (no import cycle with ppo.train)
-    from capcli.ppo.parts import Parts
-    from capcli.ppo.rollout import Rollout
-    from capcli.ppo.train import TrainResult
+from capcli.ppo.parts import Parts
+from capcli.ppo.rollout import Rollout
+
+
+@dataclass
+class TrainResult:
+    """What ``ppo.train`` returns (defined here, beside what its callbacks see: ``on_train_end`` gets it)."""
+
+    steps: int
+    updates: int
+    ep_return_mean: float
+    """Mean team return of the episodes finished in the last rollout that finished any."""
+    wall_s: float
+    resumed: bool
+    stopped: bool = False
+    """``should_stop`` or a callback stopped it before ``total_steps``: latest.pt holds ``steps`` (when an update
+    ran), and there is no final checkpoint."""
 
 
 @dataclass(frozen=True)

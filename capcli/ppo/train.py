@@ -16,14 +16,14 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import torch
 from torch import nn
 
 from capcli.ppo import checkpoint as ckpt
-from capcli.ppo.callbacks import Callback, TrainInfo, call_all
+from capcli.ppo.callbacks import Callback, TrainInfo, TrainResult, call_all
 from capcli.ppo.functional import (
     categorical_logprob_entropy,
     clipped_policy_loss,
@@ -59,19 +59,6 @@ def check_finite(parts: Parts, losses: dict[str, float], steps: int) -> None:
 CHECKPOINT_MAX_INTERVAL_S = 300.0
 """latest.pt is also written at the first update boundary this many seconds after the last one, whatever
 ``algo.checkpoint_every`` says: a SIGKILL (or a lost node) costs at most about five minutes of training."""
-
-
-@dataclass
-class TrainResult:
-    steps: int
-    updates: int
-    ep_return_mean: float
-    """Mean team return of the episodes finished in the last rollout that finished any."""
-    wall_s: float
-    resumed: bool
-    stopped: bool = False
-    """``should_stop`` or a callback stopped it before ``total_steps``: latest.pt holds ``steps`` (when an update
-    ran), and there is no final checkpoint."""
 
 
 @torch.no_grad()
