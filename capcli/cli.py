@@ -251,22 +251,26 @@ def bench_train(
 @user_errors
 def bench_peers(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per system, then one per ratio."),
-    seconds: float = typer.Option(60.0, help="Training wall time per system (setup and evaluation excluded)."),
+    seconds: float = typer.Option(120.0, help="capcli's training wall time per system, at most (setup and "
+                                  "evaluation excluded); with --peer-budget 0, every system's."),
     max_steps: int = typer.Option(10**9, "--max-steps", help="At most this many env steps per system."),
-    target: Optional[float] = typer.Option(None, help="Greedy training-teams return to time (default -200)."),
+    target: Optional[float] = typer.Option(None, help="Greedy training-teams return to time (default -150)."),
+    peer_budget: float = typer.Option(20.0, "--peer-budget", help="Each peer's wall time: this many times its "
+                                      "capcli partner's time to the target (0: --seconds for all, no stop)."),
+    jobs: int = typer.Option(1, "--jobs", help="Systems trained at a time (one per core)."),
     systems: Optional[str] = typer.Option(
         None, "--systems", help="Comma-separated subset (default all): capcli-ca_cc_gnn, capcli-ca_mlp, "
-        "benchmarl-mappo-mlp, benchmarl-mappo-gnn, sb3-ppo."
+        "benchmarl-mappo-mlp, benchmarl-mappo-gnn, sb3-ppo, sb3-ppo-tuned."
     ),
     seed: int = typer.Option(0, help="Seed of every system."),
     quick: bool = typer.Option(False, "--quick", help="Tiny peer batches (for tests)."),
 ) -> None:
-    """Race capcli's PPO against BenchMARL MAPPO and SB3 PPO on HSN; skips a peer whose extra is missing."""
+    """Race capcli's PPO against BenchMARL MAPPO and SB3 PPO to a return on HSN; skips a peer whose extra is missing."""
     from capcli.bench.peers import DEFAULT_TARGET, run_peers_bench
 
     run_peers_bench(
         json_lines=json_lines, seconds=seconds, max_steps=max_steps,
-        target=DEFAULT_TARGET if target is None else target,
+        target=DEFAULT_TARGET if target is None else target, peer_budget=peer_budget, jobs=jobs,
         systems=[s.strip() for s in systems.split(",") if s.strip()] if systems else None, seed=seed, quick=quick,
     )
 

@@ -23,6 +23,8 @@ def test_unknown_system_and_bad_budget():
         peers.race(["capcli-resnet"])
     with pytest.raises(UserError, match="--seconds"):
         peers.race(["capcli-ca_mlp"], seconds=0)
+    with pytest.raises(UserError, match="--peer-budget must be >= 0 and --jobs >= 1"):
+        peers.race(["capcli-ca_mlp"], jobs=0)
 
 
 def test_missing_peer_is_skipped_with_the_install_line(monkeypatch, capsys):
@@ -32,7 +34,8 @@ def test_missing_peer_is_skipped_with_the_install_line(monkeypatch, capsys):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "benchmarl" else real(name, *a))
     rows = peers.run_peers_bench(json_lines=True, systems=["benchmarl-mappo-mlp"], seconds=1)
     assert rows[0].status == "skipped" and rows[0].reason == "benchmarl is not installed: pip install 'capcli[torchrl]'"
-    line = json.loads(capsys.readouterr().out.splitlines()[0])
+    header, line = (json.loads(x) for x in capsys.readouterr().out.splitlines()[:2])
+    assert header["target"] == -150.0 and "best constant action" in header["race"]
     assert line["system"] == "benchmarl-mappo-mlp" and line["status"] == "skipped"
 
 
@@ -60,12 +63,37 @@ def test_ratios_and_return_at_equal_steps():
     assert r["peer"] == "sb3-ppo" and r["env_steps_per_s"] == pytest.approx(20.0)
     assert r["wall_to_target"] == pytest.approx(30.0) and r["env_steps_to_target"] == pytest.approx(1.5)
     assert r["capcli_return_at_peer_steps"] == pytest.approx(-90.0)
+    # at capcli's time (0.2 s) and steps (2000) to the target: the peer had not evaluated yet / was at -217
+    assert r["equal_wall_s"] == 0.2 and r["peer_return_at_equal_wall"] is None
+    assert r["equal_env_steps"] == 2000 and r["peer_return_at_equal_steps"] == pytest.approx(-250 + 100 / 3, abs=0.1)
+    assert peers.return_at(peer, 4.5, by="wall") == pytest.approx(-200.0)
+    # a peer that never gets there: the ratio is a lower bound, its budget over capcli's time
+    slow = _row("sb3-ppo", [(1500, 3.0, -250.0), (3000, 6.0, -210.0)])
+    (r,) = peers.ratios([mine, slow])
+    assert r["wall_to_target"] is None and r["wall_to_target_at_least"] == pytest.approx(30.0)
+
+
+def test_each_peer_gets_its_partners_time_to_the_target_times_the_budget():
+    """Real children: capcli reaches a trivial target at its first update, so the peer's budget is 20x that
+    time, and both stop at the target; an unreachable target gives the peer its budget x capcli's whole time."""
+    pytest.importorskip("stable_baselines3", reason="optional extra: pip install 'capcli[peers]'")
+    mine, peer = peers.race(["capcli-ca_mlp", "sb3-ppo"], seconds=30, target=-10_000.0, quick=True, eval_episodes=1)
+    assert mine.status == peer.status == "ok", (mine.reason, peer.reason)
+    assert mine.reached and mine.evals == 1 and peer.reached and peer.evals == 1
+    assert peer.budget_s == pytest.approx(20 * mine.wall_to_target_s, abs=0.1)
+    mine, peer = peers.race(["capcli-ca_mlp", "sb3-ppo"], seconds=1.0, target=10_000.0, quick=True, eval_episodes=1,
+                            peer_budget=2)
+    assert not mine.reached and not peer.reached
+    assert peer.budget_s == pytest.approx(2 * mine.train_wall_s, abs=0.1) and peer.train_wall_s >= peer.budget_s
+    (r,) = [x for x in peers.ratios([mine, peer]) if x["peer"] == "sb3-ppo"]
+    assert r["wall_to_target"] is None and r["wall_to_target_at_least"] is None and not r["capcli_reached"]
 
 
 def test_bench_peers_json_tiny_budget(capsys):
     """One tiny budget for every system whose extra is installed here; the others say why they are skipped."""
     systems = ["capcli-ca_mlp", "benchmarl-mappo-mlp", "sb3-ppo"]
-    rows = peers.run_peers_bench(json_lines=True, systems=systems, seconds=0.2, quick=True, eval_episodes=1)
+    rows = peers.run_peers_bench(json_lines=True, systems=systems, seconds=0.2, quick=True, eval_episodes=1,
+                                 peer_budget=0)
     out = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
     got = [o for o in out if "system" in o]
     assert [o["system"] for o in got] == systems

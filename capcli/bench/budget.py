@@ -12,12 +12,16 @@ import torch
 
 ENV = "hsn"
 TEAM_SIZE = 4
-DEFAULT_TARGET = -200.0
+DEFAULT_TARGET = -150.0
 """Greedy training-teams return (HSN ``paper`` reward summed over the 81 steps, mean over the 5
-teams x 4 episodes) that the race times. On these episodes uniform random actions score -338,
-all-stop -348 and the best constant action (-x) -211, so -200 needs a policy that reacts to its
-observation. For scale: capcli's stochastic training-rollout return is -117 (CA(MLP)) / -139
-(CA+CC(GNN)) after 337k env steps and -98 / -66 after 2M."""
+teams x 4 episodes) that the race times."""
+TARGET_WHY = ("-150: on these episodes uniform random actions score -338, all-stop -348, the best constant "
+              "action (-x) -211 and an untrained policy about -340, so only a policy that reacts to its "
+              "observation gets there; capcli's architectures do in well under a minute on one core")
+"""Printed with the race: why the default target means something (issue 21 §1; the old -200 was reached by a
+first update that learnt one constant action)."""
+PEER_BUDGET = 20.0
+"""Each peer trains for this many times its capcli partner's wall time to the target (or until it gets there)."""
 
 
 @dataclass
@@ -44,6 +48,8 @@ class PeerRow:
     setup_s: float = 0.0
     """Building the system (config, env, networks) before its first step; not in train_wall_s."""
     settings: str = ""
+    budget_s: float = 0.0
+    """The training wall time this system was given (a peer: ``PEER_BUDGET`` x its partner's time to target)."""
 
 
 class GreedyEval:
@@ -83,8 +89,10 @@ class GreedyEval:
 class Budget:
     """Training wall clock (paused during evaluation), the budget, and the curve."""
 
-    def __init__(self, row: PeerRow, seconds: float, max_steps: int, evaluate: GreedyEval) -> None:
+    def __init__(self, row: PeerRow, seconds: float, max_steps: int, evaluate: GreedyEval,
+                 stop_at_target: bool = False) -> None:
         self.row, self.seconds, self.max_steps, self.evaluate = row, seconds, max_steps, evaluate
+        self.stop_at_target = stop_at_target
         self.train_s = 0.0
         self._created = self._since = time.perf_counter()
 
@@ -96,7 +104,7 @@ class Budget:
         self._since = time.perf_counter()
 
     def checkpoint(self, env_steps: int, act: Callable) -> bool:
-        """Record an update; True while the budget lasts."""
+        """Record an update; True while the budget lasts (and, with ``stop_at_target``, the target is not met)."""
         now = time.perf_counter()
         self.train_s += now - self._since
         ret = self.evaluate(act)
@@ -108,4 +116,6 @@ class Budget:
         if not row.reached and ret >= row.target:
             row.reached, row.steps_to_target, row.wall_to_target_s = True, int(env_steps), round(self.train_s, 3)
         self._since = time.perf_counter()
+        if self.stop_at_target and row.reached:
+            return False
         return self.train_s < self.seconds and env_steps < self.max_steps

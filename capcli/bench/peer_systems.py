@@ -119,7 +119,13 @@ def train_benchmarl(gnn: bool, budget: Budget, seed: int, tmp: str, quick: bool 
             f"{config.on_policy_collected_frames_per_batch} frames per iteration")
 
 
-def train_sb3(budget: Budget, seed: int, copies: int = 16) -> str:
+SB3_TUNED = dict(n_steps=81, n_epochs=4, learning_rate=5e-4, ent_coef=0.01, gae_lambda=0.95, gamma=0.99)
+"""``sb3-ppo-tuned``: capcli's own PPO settings (81-step rollouts, 4 epochs x 4 minibatches, lr 5e-4, entropy
+0.01), which train HSN in capcli: the race then differs in the implementation alone. ``sb3-ppo`` is SB3's
+published defaults (2048-step rollouts, 10 epochs of minibatches of 64, lr 3e-4, no entropy bonus)."""
+
+
+def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: bool = False) -> str:
     import supersuit as ss
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -137,10 +143,11 @@ def train_sb3(budget: Budget, seed: int, copies: int = 16) -> str:
     venv.venv.reset(seed=seed)
     set_random_seed(seed)
     venv = VecMonitor(venv)
-    n_steps = 81
-    model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_steps * copies * TEAM_SIZE // 4, n_epochs=4,
-                learning_rate=5e-4, ent_coef=0.01, gae_lambda=0.95, gamma=0.99, verbose=0,
-                device="cpu")
+    if tuned:
+        settings = dict(SB3_TUNED, batch_size=SB3_TUNED["n_steps"] * copies * TEAM_SIZE // 4)
+    else:
+        settings = {"n_steps": 64} if copies < 16 else {}  # the tests' tiny budget: a first update in seconds
+    model = PPO("MlpPolicy", venv, verbose=0, device="cpu", **settings)
 
     def act(o, team, adjacency):
         x = actor_inputs(Extra.CAPABILITY, o, team, team.capabilities.shape[-1])
@@ -168,9 +175,12 @@ def train_sb3(budget: Budget, seed: int, copies: int = 16) -> str:
     if cb.go:  # stopped by SB3 itself, not by the budget: record the last update
         budget.checkpoint(model.num_timesteps // TEAM_SIZE, act)
     venv.close()
-    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, parameter sharing via SuperSuit "
-            f"{_version('supersuit')} agents-as-envs ({copies} envs x {TEAM_SIZE} robots), n_steps {n_steps}, "
-            f"4 epochs x 4 minibatches, lr 5e-4; decentralised critic (own observation)")
+    rollout = model.n_steps * copies * TEAM_SIZE
+    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, {'tuned (capcli-s settings)' if tuned else 'defaults'}"
+            f", parameter sharing via SuperSuit {_version('supersuit')} agents-as-envs ({copies} envs x {TEAM_SIZE} "
+            f"robots), n_steps {model.n_steps}, {model.n_epochs} epochs x {rollout // model.batch_size} minibatches "
+            f"of {model.batch_size}, lr {model.learning_rate}, entropy {model.ent_coef}; decentralised critic "
+            "(own observation)")
 
 
 def _version(dist: str) -> str:

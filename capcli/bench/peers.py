@@ -34,15 +34,16 @@ from dataclasses import asdict
 import torch
 
 from capcli.bench import peer_systems
-from capcli.bench.budget import DEFAULT_TARGET, ENV, TEAM_SIZE, Budget, GreedyEval, PeerRow
+from capcli.bench.budget import DEFAULT_TARGET, ENV, PEER_BUDGET, TARGET_WHY, TEAM_SIZE, Budget, GreedyEval, PeerRow
 from capcli.errors import UserError
 
 __all__ = ["DEFAULT_TARGET", "ENV", "PEER_OF", "SYSTEMS", "TEAM_SIZE", "Budget", "GreedyEval", "PeerRow", "race",
            "ratios", "return_at", "run_peers_bench", "run_system"]
 
-SYSTEMS = ("capcli-ca_cc_gnn", "capcli-ca_mlp", "benchmarl-mappo-mlp", "benchmarl-mappo-gnn", "sb3-ppo")
+SYSTEMS = ("capcli-ca_cc_gnn", "capcli-ca_mlp", "benchmarl-mappo-mlp", "benchmarl-mappo-gnn", "sb3-ppo",
+           "sb3-ppo-tuned")
 PEER_OF = {"benchmarl-mappo-mlp": "capcli-ca_mlp", "benchmarl-mappo-gnn": "capcli-ca_cc_gnn",
-           "sb3-ppo": "capcli-ca_mlp"}
+           "sb3-ppo": "capcli-ca_mlp", "sb3-ppo-tuned": "capcli-ca_mlp"}
 """Which capcli system each peer is compared with (same observation, MLP with MLP, GNN with GNN)."""
 
 _NEEDS = {
@@ -50,6 +51,7 @@ _NEEDS = {
     "benchmarl-mappo-gnn": (("benchmarl", "torchrl"), ("torchrl", "torchrl"), ("torch_geometric", "torchrl")),
     "sb3-ppo": (("stable_baselines3", "peers"), ("supersuit", "pettingzoo"), ("pettingzoo", "pettingzoo")),
 }
+_NEEDS["sb3-ppo-tuned"] = _NEEDS["sb3-ppo"]
 
 
 def missing_extra(system: str) -> str:
@@ -63,22 +65,23 @@ def missing_extra(system: str) -> str:
 
 
 def run_system(system: str, seconds: float, max_steps: int, target: float, seed: int = 0,
-               eval_episodes: int = 4, quick: bool = False) -> PeerRow:
+               eval_episodes: int = 4, quick: bool = False, stop_at_target: bool = False) -> PeerRow:
     """Train one system in this process (one torch thread) and return its row."""
     import tempfile
 
     torch.set_num_threads(1)
     os.environ.setdefault("TQDM_DISABLE", "1")  # BenchMARL's progress bar
     row = PeerRow(system, "ok", target=target)
-    budget = Budget(row, seconds, max_steps, GreedyEval(ENV, eval_episodes))
+    budget = Budget(row, seconds, max_steps, GreedyEval(ENV, eval_episodes), stop_at_target=stop_at_target)
     try:
         if system.startswith("capcli-"):
             row.settings = peer_systems.train_capcli(system.removeprefix("capcli-"), budget, seed)
         elif system.startswith("benchmarl-"):
             with tempfile.TemporaryDirectory() as tmp:
                 row.settings = peer_systems.train_benchmarl(system.endswith("gnn"), budget, seed, tmp, quick)
-        elif system == "sb3-ppo":
-            row.settings = peer_systems.train_sb3(budget, seed, copies=2 if quick else 16)
+        elif system in ("sb3-ppo", "sb3-ppo-tuned"):
+            row.settings = peer_systems.train_sb3(budget, seed, copies=2 if quick else 16,
+                                                  tuned=system.endswith("tuned"))
         else:
             raise ValueError(f"unknown system {system!r}; expected one of {list(SYSTEMS)}")
     except ValueError:
@@ -120,74 +123,125 @@ def _run_child(args: dict, timeout: float) -> dict:
             "reason": f"no result from the child process (exit code {done.returncode})"}
 
 
-def race(systems: Sequence[str] = SYSTEMS, seconds: float = 60.0, max_steps: int = 10**9,
+def race(systems: Sequence[str] = SYSTEMS, seconds: float = 120.0, max_steps: int = 10**9,
          target: float = DEFAULT_TARGET, seed: int = 0, eval_episodes: int = 4, quick: bool = False,
-         on_row: Callable[[PeerRow], None] | None = None) -> list[PeerRow]:
-    """Each system in a fresh child interpreter, one after another; skipped systems say why."""
+         on_row: Callable[[PeerRow], None] | None = None, peer_budget: float = PEER_BUDGET,
+         jobs: int = 1) -> list[PeerRow]:
+    """Each system in a fresh child interpreter; skipped systems say why.
+
+    capcli's systems run first, for ``seconds`` each or until they reach ``target``. Each peer then gets
+    ``peer_budget`` times its capcli partner's wall time to the target (``peer_budget`` x ``seconds`` when the
+    partner did not get there) and stops at the target too. ``peer_budget`` 0: every system trains for
+    ``seconds``, target or not. ``jobs``: children at a time (one per core; capcli's pair runs side by side too,
+    so every system is timed under the same load)."""
     unknown = [s for s in systems if s not in SYSTEMS]
     if unknown:
         raise UserError(f"unknown system(s) {unknown}; expected some of {list(SYSTEMS)}")
     if seconds <= 0 or max_steps < 1:
         raise UserError(f"--seconds must be > 0 and --max-steps >= 1, got {seconds} and {max_steps}")
-    rows = []
-    for system in systems:
+    if peer_budget < 0 or jobs < 1:
+        raise UserError(f"--peer-budget must be >= 0 and --jobs >= 1, got {peer_budget} and {jobs}")
+    stop = peer_budget > 0
+    done: dict[str, PeerRow] = {}
+
+    def budget_of(system: str) -> float:
+        partner = done.get(PEER_OF.get(system, ""))
+        if not stop or system.startswith("capcli-") or partner is None or partner.status != "ok":
+            return seconds
+        return peer_budget * (partner.wall_to_target_s if partner.reached else partner.train_wall_s or seconds)
+
+    def run(system: str) -> PeerRow:
         reason = missing_extra(system)
         if reason:
-            row = PeerRow(system, "skipped", reason=reason, target=target)
+            return PeerRow(system, "skipped", reason=reason, target=target)
+        budget = budget_of(system)
+        args = dict(system=system, seconds=budget, max_steps=max_steps, target=target, seed=seed,
+                    eval_episodes=eval_episodes, quick=quick, stop_at_target=stop)
+        got = _run_child(args, timeout=budget * 20 + 600)
+        got["curve"] = [tuple(c) for c in got.get("curve", [])]
+        for k in ("best_return", "final_return"):
+            if got.get(k) is None:
+                got.pop(k, None)
+        row = PeerRow(**{k: v for k, v in got.items() if k in PeerRow.__dataclass_fields__})
+        row.budget_s = round(budget, 1)
+        return row
+
+    ours = [s for s in systems if s.startswith("capcli-")]
+    theirs = [s for s in systems if not s.startswith("capcli-")]
+    for wave in (ours, theirs):
+        if jobs > 1 and len(wave) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            # the longest budgets first, so the cores stay busy to the end
+            wave = sorted(wave, key=budget_of, reverse=True)
+            with ThreadPoolExecutor(jobs) as pool:
+                for system, row in zip(wave, pool.map(run, wave)):
+                    done[system] = row
         else:
-            args = dict(system=system, seconds=seconds, max_steps=max_steps, target=target, seed=seed,
-                        eval_episodes=eval_episodes, quick=quick)
-            got = _run_child(args, timeout=seconds * 20 + 600)
-            got["curve"] = [tuple(c) for c in got.get("curve", [])]
-            for k in ("best_return", "final_return"):
-                if got.get(k) is None:
-                    got.pop(k, None)
-            row = PeerRow(**{k: v for k, v in got.items() if k in PeerRow.__dataclass_fields__})
-        rows.append(row)
-        if on_row is not None:
-            on_row(row)
-    return rows
+            for system in wave:
+                done[system] = run(system)
+        for system in wave:
+            if on_row is not None:
+                on_row(done[system])
+    return [done[s] for s in systems]
 
 
-def return_at(row: PeerRow, steps: int) -> float | None:
-    """The row's greedy return at ``steps`` env steps: linear between evaluations, from the untrained
-    policy's return at 0 steps; None past its last evaluation (or before its first, with no start)."""
-    curve = [(s, r) for s, _, r in row.curve]
-    if not curve or steps > curve[-1][0]:
+def return_at(row: PeerRow, x: float, by: str = "steps") -> float | None:
+    """The row's greedy return at ``x`` env steps (``by="steps"``) or ``x`` training seconds (``by="wall"``):
+    linear between evaluations, from the untrained policy's return at 0; None past its last evaluation (or
+    before its first, with no start)."""
+    column = {"steps": 0, "wall": 1}[by]
+    curve = [(c[column], c[2]) for c in row.curve]
+    if not curve or x > curve[-1][0]:
         return None
     if row.start_return is None:
-        if steps < curve[0][0]:
+        if x < curve[0][0]:
             return None
         prev = curve[0]
     else:
         prev = (0, row.start_return)
     for s, r in curve:
-        if s >= steps:
+        if s >= x:
             if s == prev[0]:
                 return r
-            return prev[1] + (r - prev[1]) * (steps - prev[0]) / (s - prev[0])
+            return prev[1] + (r - prev[1]) * (x - prev[0]) / (s - prev[0])
         prev = (s, r)
     return None
 
 
+def _round(x: float | None, digits: int = 1) -> float | None:
+    return None if x is None else round(x, digits)
+
+
 def ratios(rows: Sequence[PeerRow]) -> list[dict]:
-    """capcli against each peer: speed, time to target, return at the peer's env steps."""
+    """capcli against each peer (peer / capcli): env steps/s; wall time and env steps to the target (a peer
+    that did not get there within its budget gives a lower bound, ``wall_to_target_at_least``); and each
+    system's return at equal wall time and at equal env steps (capcli's time and steps to the target)."""
     by = {r.system: r for r in rows}
     out = []
     for peer, mine in PEER_OF.items():
         p, c = by.get(peer), by.get(mine)
         if p is None or c is None or p.status != "ok" or c.status != "ok":
             continue
-        at = return_at(c, p.env_steps)
+        both = p.reached and c.reached
+        at_wall = c.wall_to_target_s if c.reached else c.train_wall_s
+        at_steps = c.steps_to_target if c.reached else c.env_steps
         out.append({
-            "capcli": mine, "peer": peer,
+            "capcli": mine, "peer": peer, "target": c.target, "capcli_reached": c.reached, "peer_reached": p.reached,
+            "peer_budget_s": p.budget_s or p.train_wall_s,
             "env_steps_per_s": round(c.env_steps_per_s / p.env_steps_per_s, 1) if p.env_steps_per_s else None,
             "wall_to_target": (round(p.wall_to_target_s / c.wall_to_target_s, 1)
-                               if p.reached and c.reached and c.wall_to_target_s else None),
+                               if both and c.wall_to_target_s else None),
+            "wall_to_target_at_least": (round(p.train_wall_s / c.wall_to_target_s, 1)
+                                        if c.reached and not p.reached and c.wall_to_target_s else None),
             "env_steps_to_target": (round(p.steps_to_target / c.steps_to_target, 2)
-                                    if p.reached and c.reached and c.steps_to_target else None),
-            "peer_env_steps": p.env_steps, "peer_final_return": p.final_return,
-            "capcli_return_at_peer_steps": None if at is None else round(at, 1),
+                                    if both and c.steps_to_target else None),
+            "equal_wall_s": at_wall, "capcli_return_at_equal_wall": _round(return_at(c, at_wall, "wall")),
+            "peer_return_at_equal_wall": _round(return_at(p, at_wall, "wall")),
+            "equal_env_steps": at_steps, "capcli_return_at_equal_steps": _round(return_at(c, at_steps)),
+            "peer_return_at_equal_steps": _round(return_at(p, at_steps)),
+            "peer_env_steps": p.env_steps, "peer_final_return": p.final_return, "peer_best_return": p.best_return,
+            "capcli_return_at_peer_steps": _round(return_at(c, p.env_steps)),
         })
     return out
 
@@ -196,9 +250,10 @@ def _fmt(x, spec: str, none: str = "-") -> str:
     return none if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
 
 
-def run_peers_bench(json_lines: bool = False, seconds: float = 60.0, max_steps: int = 10**9,
+def run_peers_bench(json_lines: bool = False, seconds: float = 120.0, max_steps: int = 10**9,
                     target: float = DEFAULT_TARGET, systems: Sequence[str] | None = None, seed: int = 0,
-                    eval_episodes: int = 4, quick: bool = False) -> list[PeerRow]:
+                    eval_episodes: int = 4, quick: bool = False, peer_budget: float = PEER_BUDGET,
+                    jobs: int = 1) -> list[PeerRow]:
     """The race, printed as a table (or one JSON object per system with ``--json``), then the ratios."""
     systems = tuple(systems) if systems else SYSTEMS
 
@@ -214,22 +269,38 @@ def run_peers_bench(json_lines: bool = False, seconds: float = 60.0, max_steps: 
             reach = (f"{_fmt(row.wall_to_target_s, '.1f')} s / {row.steps_to_target:,}" if row.reached
                      else "not reached")
             print(f"{row.system:<22} {row.env_steps_per_s:>9,.0f} {row.env_steps:>9,} {row.train_wall_s:>7.1f} "
-                  f"{reach:>22} {row.best_return:>8.0f} {row.final_return:>8.0f} {row.peak_rss_mb:>7.0f}", flush=True)
+                  f"{row.budget_s:>7.0f} {reach:>22} {row.best_return:>8.0f} {row.peak_rss_mb:>7.0f}", flush=True)
 
-    if not json_lines:
-        print(f"HSN, {TEAM_SIZE} robots, training teams; {seconds:g} s of training per system (evaluation "
-              f"excluded), 1 torch thread each; target greedy return {target:g}")
-        print(f"{'system':<22} {'steps/s':>9} {'steps':>9} {'wall s':>7} {'to target (s / steps)':>22} "
-              f"{'best':>8} {'final':>8} {'RSS MB':>7}")
-    rows = race(systems, seconds, max_steps, target, seed, eval_episodes, quick, on_row=show)
+    how = (f"capcli's systems train up to {seconds:g} s or to the target; each peer {peer_budget:g}x its capcli "
+           "partner's time to the target, or to the target" if peer_budget > 0 else
+           f"{seconds:g} s of training per system")
+    header = (f"HSN, {TEAM_SIZE} robots, training teams; {how} (evaluation excluded); 1 torch thread each, "
+              f"{jobs} at a time; target greedy return {target:g}"
+              + (f" ({TARGET_WHY})" if target == DEFAULT_TARGET else ""))
+    if json_lines:
+        print(json.dumps({"race": header, "target": target, "peer_budget": peer_budget, "jobs": jobs}), flush=True)
+    else:
+        print(header)
+        print(f"{'system':<22} {'steps/s':>9} {'steps':>9} {'wall s':>7} {'budget':>7} {'to target (s / steps)':>22} "
+              f"{'best':>8} {'RSS MB':>7}")
+    rows = race(systems, seconds, max_steps, target, seed, eval_episodes, quick, on_row=show,
+                peer_budget=peer_budget, jobs=jobs)
     rs = ratios(rows)
     if json_lines:
         for r in rs:
             print(json.dumps({"ratio": r}), flush=True)
         return rows
     for r in rs:
-        print(f"{r['capcli']} vs {r['peer']}: {_fmt(r['env_steps_per_s'], '.1f')}x env steps/s, "
-              f"{_fmt(r['wall_to_target'], '.1f')}x faster to target, {_fmt(r['env_steps_to_target'], '.2f')}x "
-              f"env steps to target (peer/capcli); at the peer's {r['peer_env_steps']:,} steps: capcli "
-              f"{_fmt(r['capcli_return_at_peer_steps'], '.0f')} vs peer {_fmt(r['peer_final_return'], '.0f')}")
+        if r["wall_to_target"] is not None:
+            wall = f"{r['wall_to_target']:.1f}x faster to target"
+        elif r["wall_to_target_at_least"] is not None:
+            wall = f"peer not within {r['wall_to_target_at_least']:.0f}x (>= {r['wall_to_target_at_least']:.0f}x)"
+        else:
+            wall = "capcli did not reach the target"
+        print(f"{r['capcli']} vs {r['peer']}: {_fmt(r['env_steps_per_s'], '.1f')}x env steps/s, {wall}, "
+              f"{_fmt(r['env_steps_to_target'], '.2f')}x env steps to target (peer/capcli); at equal wall time "
+              f"({_fmt(r['equal_wall_s'], '.1f')} s) capcli {_fmt(r['capcli_return_at_equal_wall'], '.0f')} vs peer "
+              f"{_fmt(r['peer_return_at_equal_wall'], '.0f')}; at equal env steps ({r['equal_env_steps']:,}) capcli "
+              f"{_fmt(r['capcli_return_at_equal_steps'], '.0f')} vs peer "
+              f"{_fmt(r['peer_return_at_equal_steps'], '.0f')}")
     return rows
