@@ -247,6 +247,22 @@ def bench_train(
     run_train_bench(json_lines=json_lines, updates=updates, overrides=overrides or [])
 
 
+@bench_app.command("study")
+@user_errors
+def bench_study(
+    overrides: list[str] = typer.Argument(..., help="The sweep, as for `capcli train -m`, e.g. "
+                                          "experiment=converged_hmt arch=ca_mlp,ca_gnn seed=0,1,2"),
+    processes: Optional[int] = typer.Option(None, "--processes", help="Trainer processes at a time (default: "
+                                            "one per core)."),
+    updates: int = typer.Option(3, help="PPO updates measured per kind of job."),
+    json_lines: bool = typer.Option(False, "--json", help="One JSON object per kind of job, then the total."),
+) -> None:
+    """The projected training wall time of a sweep on this machine, from a short measurement of each kind of job."""
+    from capcli.bench.study import run_study_bench
+
+    run_study_bench([o for o in overrides if o != "-m"], processes=processes, updates=updates, json_lines=json_lines)
+
+
 @bench_app.command("peers")
 @user_errors
 def bench_peers(
