@@ -16,8 +16,8 @@ DEFAULT_TARGET = -150.0
 """Greedy training-teams return (HSN ``paper`` reward summed over the 81 steps, mean over the 5
 teams x 4 episodes) that the race times."""
 TARGET_WHY = ("-150: on these episodes uniform random actions score -338, all-stop -348, the best constant "
-              "action (-x) -211 and an untrained policy about -340, so only a policy that reacts to its "
-              "observation gets there; capcli's architectures do in well under a minute on one core")
+              "action (-x) -211, and untrained policies start between -551 and -211, so only a policy that "
+              "reacts to its observation gets there; capcli's architectures do in well under a minute on one core")
 """Printed with the race: why the default target means something (issue 21 §1; the old -200 was reached by a
 first update that learnt one constant action)."""
 PEER_BUDGET = 20.0
