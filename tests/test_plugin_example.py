@@ -66,3 +66,31 @@ def test_a_plugins_own_settings_are_checked_at_composition(tmp_path: Path) -> No
                               "--store", str(tmp_path / "runs")])
     assert bad.exit_code == 2 and "arch.heads must be >= 1 and divide arch.hidden=64" in bad.output
     assert not (tmp_path / "runs" / "smoke").exists()
+
+
+def test_the_adapters_serve_a_plugin_env_with_a_plugin_archs_observation() -> None:
+    """PettingZoo and TorchRL over ``hsn_speed`` (radius and speed): the observation the ``ca_attn`` actor takes,
+    a few steps with random actions, every robot inside the arena."""
+    from capcli import registry
+
+    cap_dim = registry.get_env("hsn_speed").cap_dim  # the entry point loads it
+    assert cap_dim == registry.get_env("hsn").cap_dim + 1  # sensing radius, and speed
+    pettingzoo = pytest.importorskip("pettingzoo", reason="optional extra: pip install 'capcli[pettingzoo]'")
+    assert pettingzoo
+    from capcli.interop.pettingzoo import parallel_env
+
+    env = parallel_env("hsn_speed", arch="ca_attn", flatten=True, seed=3)
+    obs, _ = env.reset(seed=3)
+    assert set(obs) == set(env.agents) and len(obs) == 4
+    width = env.observation_space(env.agents[0]).shape[0]
+    for _ in range(5):
+        obs, rewards, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+        assert all(o.shape == (width,) for o in obs.values()) and len(set(rewards.values())) == 1
+    pytest.importorskip("torchrl", reason="optional extra: pip install 'capcli[torchrl]'")
+    from capcli.interop.torchrl import CapcliEnv
+
+    env = CapcliEnv("hsn_speed", num_envs=3, arch="ca_attn", seed=3)
+    rollout = env.rollout(5)
+    assert rollout.batch_size == (3, 5)
+    assert rollout["agents", "observation"].shape[:3] == (3, 5, 4)
+    assert rollout["agents", "observation"].shape[-1] == width
