@@ -31,3 +31,30 @@ def test_bench_train_prints_a_row_per_env_and_arch():
     assert all(r["num_envs"] == 2 and r["num_steps"] == 4 and r["end_to_end_sps"] > 0 for r in rows)
     bad = runner.invoke(app, ["bench", "train", "--updates", "0"])
     assert bad.exit_code == 2 and "--updates must be >= 1" in bad.output
+
+
+def test_bench_train_numbers_are_the_real_trainers(tmp_path):
+    """A row is ``ppo.train`` itself (final checkpoint, progress.csv): its phase figures are the fastest of the
+    trainer's own logged timings after the warm-up update, on the thread count it was asked for."""
+    import csv
+
+    import pytest
+    import torch
+
+    from capcli.bench.train import bench_one
+
+    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
+    before = torch.get_num_threads()
+    row = bench_one("hmt", "ca_mlp", 2, tiny, threads=1, run_dir=tmp_path)
+    assert torch.get_num_threads() == before and row.threads == 1
+    final = torch.load(tmp_path / "checkpoints" / "final.pt", weights_only=True)
+    assert final["counters"]["steps"] == 3 * 8 and final["counters"]["updates"] == 3
+    logged = list(csv.DictReader((tmp_path / "train" / "progress.csv").open()))
+    assert [int(r["time/total_timesteps"]) for r in logged] == [8, 16, 24]
+    assert "rollout/quota_met_mean" in logged[0]  # the trainer's episode stats (HMT's final_metrics)
+    rollout_s = min(float(r["time/rollout_s"]) for r in logged[1:])
+    update_s = min(float(r["time/update_s"]) for r in logged[1:])
+    assert row.rollout_sps == pytest.approx(8 / rollout_s)
+    assert row.update_sps == pytest.approx(8 / update_s)
+    assert row.end_to_end_sps == pytest.approx(8 / (rollout_s + update_s))
+    assert row.bound_sps > 0 and row.end_to_end_cpu_sps > 0

@@ -66,7 +66,7 @@ def test_checkpoints_logs_and_act(tmp_path, env, arch, advantage):
     assert len(events) == 1  # TensorBoard
     assert sorted(set(files) - set(events)) == ["checkpoints/final.pt", "checkpoints/final.pt.sha256",
                                                 "checkpoints/latest.pt", "checkpoints/latest.pt.sha256",
-                                                "run.json", "train/progress.csv"]  # run.json: checkpointed steps
+                                                "train/progress.csv"]  # run.json is orchestration's
     ckpt = load(tmp_path / "checkpoints" / "final.pt")  # weights_only: no pickled objects
     assert ckpt["meta"]["arch"] == arch and ckpt["meta"]["steps"] == 768 and ckpt["meta"]["team_size"] == 4
     assert set(ckpt["meta"]) >= {"arch", "env", "variant", "obs_dim", "cap_dim", "hidden", "team_size", "steps"}

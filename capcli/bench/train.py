@@ -1,20 +1,27 @@
 """``capcli bench train``: PPO training throughput per env x architecture (the composed config: 4-robot teams,
 default settings, plus any Hydra overrides).
 
-For each combination: end-to-end env steps/s (rollout + update, as in ``ppo.train``), the
-shares of rollout and update, and a compute bound: the same networks' work on the same batch
-shapes with no env and no bookkeeping (T actor forwards, the two critic passes, then epochs x
-minibatches of forward + backward + Adam step on contiguous slices). ``end_to_end / bound``
-says how much the env and the bookkeeping cost on top of the networks.
+Each combination trains for real: ``ppo.train`` on the composed config in a temporary run folder, for
+``updates`` + 1 updates (the first warms the allocator and the thread pool), driven through its callbacks
+(``capcli.ppo.callbacks``). The figures are the trainer's own timings of each phase (the same numbers its
+progress.csv logs as ``time/rollout_s`` and ``time/update_s``), fastest of the measured updates: end-to-end
+env steps/s (rollout + update), their shares, and a compute bound: the same networks' work on the same batch
+shapes with no env and no bookkeeping (T actor forwards, the two critic passes, then epochs x minibatches of
+forward + backward + Adam step on contiguous slices), timed after each update on a twin of the run's networks
+so the run itself trains undisturbed. ``end_to_end / bound`` says how much the env and the bookkeeping cost on
+top of the networks. The trainer's work between updates (the finite check, the log row, a due checkpoint) is
+in neither phase, as before.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 
@@ -22,10 +29,11 @@ from capcli.envs.api import Team
 from capcli.errors import UserError
 from capcli.orchestration.config import compose
 from capcli.policies import ARCHS
-from capcli.ppo import Parts, build_parts, update
+from capcli.ppo import Callback, Parts, TrainInfo, build_parts, train
 from capcli.ppo.functional import categorical_logprob_entropy, clipped_policy_loss, value_loss
-from capcli.ppo.rollout import EpisodeStats, Rollout, collect
+from capcli.ppo.rollout import Rollout
 from capcli.schema import AlgoConfig
+from capcli.store.runs import RunDir
 
 
 @dataclass
@@ -82,37 +90,56 @@ def compute_bound_seconds(parts: Parts, buf: Rollout, algo: AlgoConfig) -> float
     return time.perf_counter() - start
 
 
-def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = ()) -> TrainBenchRow:
-    cfg = compose([f"env={env}", f"arch={arch}", *overrides])
+class _PhaseTimes(Callback):
+    """Fastest of the measured updates per phase (the trainer's timings), and the compute bound after each."""
+
+    def __init__(self, bound: Parts, algo: AlgoConfig, warmup: int = 1) -> None:
+        self.bound, self.algo, self.warmup = bound, algo, warmup
+        self.rollout_s = self.update_s = self.bound_s = self.rollout_cpu = self.update_cpu = math.inf
+        self.measured, self.threads = 0, 0
+
+    def on_update_end(self, info: TrainInfo) -> bool:
+        assert info.rollout is not None  # always set by the trainer
+        if info.updates <= self.warmup:  # the twin warms up too (Adam's state, autograd), unmeasured
+            compute_bound_seconds(self.bound, info.rollout, self.algo)
+            return True
+        self.rollout_s, self.update_s = min(self.rollout_s, info.rollout_s), min(self.update_s, info.update_s)
+        self.rollout_cpu = min(self.rollout_cpu, info.rollout_cpu_s)
+        self.update_cpu = min(self.update_cpu, info.update_cpu_s)
+        # alternating with training, so both see the same load of a shared machine
+        self.bound_s = min(self.bound_s, compute_bound_seconds(self.bound, info.rollout, self.algo))
+        self.measured += 1
+        self.threads = torch.get_num_threads()  # what the trainer runs on: the config's torch_threads
+        return True
+
+
+def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = (), threads: int = 1,
+              run_dir: Path | None = None) -> TrainBenchRow:
+    """One row: ``ppo.train`` for ``updates`` + 1 updates on ``threads`` torch threads, in ``run_dir`` (a
+    temporary folder if None).
+
+    Fastest of ``updates`` repeats per phase: on a shared machine the minimum is the reading least disturbed
+    by other processes."""
+    base = compose([f"env={env}", f"arch={arch}", *overrides])
+    steps_per_update = base.algo.num_envs * base.algo.num_steps
+    cfg = compose([f"env={env}", f"arch={arch}", *overrides, f"algo.total_steps={(updates + 1) * steps_per_update}",
+                   f"torch_threads={threads}", "algo.log_stdout=false", "device=cpu"])  # a CPU bench, as before
     algo = cfg.algo
-    device = torch.device("cpu")
-    parts = build_parts(cfg, device)
-    buf = Rollout.allocate(
-        algo.num_steps, algo.num_envs, cfg.env.team_size, parts.env.obs_dim, parts.env.cap_dim, device
-    )
-    stats = EpisodeStats(algo.num_envs, parts.env.metric_names, device, parts.env.final_metrics, parts.env.max_steps)
-    obs = parts.env.reset(parts.resampler.team)
-    obs = collect(parts, buf, obs, stats)  # warm-up: allocator, thread pool
-    update(parts, buf, algo)
-    # Fastest of ``updates`` repeats per phase: on a shared machine the minimum is the reading
-    # least disturbed by other processes; bound and training alternate so both see the same load.
-    rollout_s = update_s = bound_s = rollout_cpu = update_cpu = math.inf
-    for _ in range(updates):
-        t0, c0 = time.perf_counter(), time.process_time()
-        obs = collect(parts, buf, obs, stats)
-        t1, c1 = time.perf_counter(), time.process_time()
-        update(parts, buf, algo)
-        t2, c2 = time.perf_counter(), time.process_time()
-        rollout_s, update_s = min(rollout_s, t1 - t0), min(update_s, t2 - t1)
-        rollout_cpu, update_cpu = min(rollout_cpu, c1 - c0), min(update_cpu, c2 - c1)
-        bound_s = min(bound_s, compute_bound_seconds(parts, buf, algo))
-    steps = algo.num_envs * algo.num_steps
-    total = rollout_s + update_s
+    bound = build_parts(cfg, torch.device("cpu"))  # before the run's own: ppo.train seeds everything again
+    timer = _PhaseTimes(bound, algo)
+    with tempfile.TemporaryDirectory(prefix="capcli-bench-train-") as tmp:
+        result = train(cfg, RunDir(run_dir if run_dir is not None else Path(tmp)), callbacks=[timer])
+    if result.updates != updates + 1 or timer.measured != updates:
+        raise RuntimeError(f"bench train: the trainer ran {result.updates} updates ({timer.measured} measured), "
+                           f"{updates + 1} were asked for")
+    total = timer.rollout_s + timer.update_s
     return TrainBenchRow(
-        env, arch, algo.num_envs, algo.num_steps, cfg.env.team_size, torch.get_num_threads(),
-        end_to_end_sps=steps / total, rollout_share=rollout_s / total, update_share=update_s / total,
-        rollout_sps=steps / rollout_s, update_sps=steps / update_s, bound_sps=steps / bound_s,
-        of_bound=(steps / total) / (steps / bound_s), end_to_end_cpu_sps=steps / (rollout_cpu + update_cpu),
+        env, arch, algo.num_envs, algo.num_steps, cfg.env.team_size, timer.threads,
+        end_to_end_sps=steps_per_update / total, rollout_share=timer.rollout_s / total,
+        update_share=timer.update_s / total, rollout_sps=steps_per_update / timer.rollout_s,
+        update_sps=steps_per_update / timer.update_s, bound_sps=steps_per_update / timer.bound_s,
+        of_bound=(steps_per_update / total) / (steps_per_update / timer.bound_s),
+        end_to_end_cpu_sps=steps_per_update / (timer.rollout_cpu + timer.update_cpu),
     )
 
 
@@ -128,11 +155,7 @@ def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = (
               f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
     threads = torch.get_num_threads()
     for n_threads, env, arch in [(n, e, a) for n in sorted({1, threads}) for e in ("hsn", "hmt") for a in ARCHS]:
-        torch.set_num_threads(n_threads)
-        try:
-            row = bench_one(env, arch, updates, overrides)
-        finally:
-            torch.set_num_threads(threads)
+        row = bench_one(env, arch, updates, overrides, threads=n_threads)  # the trainer applies torch_threads
         rows.append(row)
         if json_lines:
             print(json.dumps(asdict(row)), flush=True)

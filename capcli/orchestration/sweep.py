@@ -16,7 +16,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -30,6 +30,9 @@ from capcli.provenance import versions
 from capcli.schema import TrainConfig, incidental_paths
 from capcli.store.atomic import atomic_write_json
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
+
+if TYPE_CHECKING:
+    from capcli.ppo.callbacks import Callback
 
 # Keys that may differ between two invocations of the same run without changing what it learns (the schema's
 # incidental marks, every generation): a resume ignores them.
@@ -244,7 +247,8 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             try:
                 from capcli import ppo
 
-                result = ppo.train(cfg, run, on_progress=on_progress, should_stop=should_stop)
+                result = ppo.train(cfg, run, on_progress=on_progress, should_stop=should_stop,
+                                   callbacks=[_record_checkpoints(run)])
             except KeyboardInterrupt as err:
                 steps = _checkpointed_steps(run)
                 run.write_status("interrupted", steps=steps, wall_s=time.time() - started)
@@ -274,6 +278,19 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
     except OSError as err:
         outcome["error"] = f"cannot write the run folder {run.path}: {err.strerror or err}"
         return outcome
+
+
+def _record_checkpoints(run: RunDir) -> Callback:
+    """The trainer's callback that keeps run.json's ``steps`` at what latest.pt holds (what a resume would start
+    from, and what ``capcli runs`` shows of a killed run): run.json is orchestration's, never the trainer's.
+    Built here, not at import: importing ``capcli.ppo`` loads torch, which ``capcli train --cfg`` never does."""
+    from capcli.ppo.callbacks import Callback, TrainInfo
+
+    class RecordCheckpoints(Callback):
+        def on_checkpoint(self, info: TrainInfo) -> None:
+            run.write_status("running", steps=info.steps, updates=info.updates)
+
+    return RecordCheckpoints()
 
 
 def _checkpointed_steps(run: RunDir) -> int:
@@ -345,10 +362,6 @@ def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
         return _record_result(result_path, {"run": run.name, "path": str(run.path), "status": "not started",
                                             "steps": 0, "return": float("nan"), "wall_s": 0.0,
                                             "error": f"{stopping.how()} before it started"})
-    if train_cfg.torch_threads > 0:
-        import torch
-
-        torch.set_num_threads(train_cfg.torch_threads)
     progress = TrainProgress(run.name, rich=_launcher_is_in_process())
     with progress:
         outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import copy
 import random
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +28,24 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} asked for, but CUDA is not available here; use device=cpu or device=auto")
     return device
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Torch's intra-op thread count is ``n`` inside (0: left as it is), and what it was again after.
+
+    ``ppo.train`` is the one place a run's ``torch_threads`` is applied, so the job, ``bench train`` (one row
+    per thread count, through the config) and a notebook's call all train on the config's count; restoring
+    it keeps a caller's own setting (a test's, the next bench row's) intact.
+    """
+    before = torch.get_num_threads()
+    if n > 0:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
 
 
 def check_algo(algo: AlgoConfig) -> None:

@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from typing import Any
 
 import torch
 from torch import nn
 
 from capcli.ppo import checkpoint as ckpt
+from capcli.ppo.callbacks import Callback, TrainInfo, TrainResult, call_all
 from capcli.ppo.functional import (
     categorical_logprob_entropy,
     clipped_policy_loss,
@@ -31,7 +33,7 @@ from capcli.ppo.functional import (
     value_loss,
 )
 from capcli.ppo.logger import log, make_logger
-from capcli.ppo.parts import Parts, build_parts, resolve_device
+from capcli.ppo.parts import Parts, build_parts, resolve_device, torch_threads
 from capcli.ppo.rollout import EpisodeStats, Rollout, collect
 from capcli.schema import AlgoConfig, TrainConfig
 from capcli.store.runs import RunDir
@@ -57,18 +59,6 @@ def check_finite(parts: Parts, losses: dict[str, float], steps: int) -> None:
 CHECKPOINT_MAX_INTERVAL_S = 300.0
 """latest.pt is also written at the first update boundary this many seconds after the last one, whatever
 ``algo.checkpoint_every`` says: a SIGKILL (or a lost node) costs at most about five minutes of training."""
-
-
-@dataclass
-class TrainResult:
-    steps: int
-    updates: int
-    ep_return_mean: float
-    """Mean team return of the episodes finished in the last rollout that finished any."""
-    wall_s: float
-    resumed: bool
-    stopped: bool = False
-    """``should_stop`` asked to stop: latest.pt holds ``steps``, and there is no final checkpoint."""
 
 
 @torch.no_grad()
@@ -150,21 +140,30 @@ def update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> dict[str, float]:
     return out
 
 
-def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | None = None,
-          should_stop: Callable[[], bool] | None = None) -> TrainResult:
+def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict[str, Any]], None] | None = None,
+          should_stop: Callable[[], bool] | None = None, callbacks: Sequence[Callback] = ()) -> TrainResult:
     """Train (or resume from ``run.latest_checkpoint``) until ``cfg.algo.total_steps`` env steps.
 
-    Writes only inside the run folder: ``run.latest_checkpoint`` (every ``checkpoint_every`` env
-    steps, at least every ``CHECKPOINT_MAX_INTERVAL_S``, and at the end), ``run.final_checkpoint``
-    (at the end), ``run.train_dir`` (progress.csv and TensorBoard events).
+    Writes only inside the run folder, and only the trainer's files: ``run.latest_checkpoint`` (every
+    ``checkpoint_every`` env steps, at least every ``CHECKPOINT_MAX_INTERVAL_S``, and at the end),
+    ``run.final_checkpoint`` (at the end), ``run.train_dir`` (progress.csv and TensorBoard events). run.json
+    is orchestration's (it records each checkpoint through ``callbacks``' ``on_checkpoint``).
 
-    ``should_stop`` is asked at every update boundary; when it says yes (SIGTERM: ``capcli.stopping``),
-    latest.pt is written there (unless it already holds this step) and the result has ``stopped``.
+    ``callbacks`` (``capcli.ppo.callbacks``) see each rollout, update and checkpoint and may stop training at
+    an update boundary. ``should_stop`` is asked at every update boundary, the first included (SIGTERM:
+    ``capcli.stopping``). Either way latest.pt is written where it stops (unless it already holds that step,
+    or no update ran) and the result has ``stopped``. ``on_progress`` gets a small dict after every update
+    (the progress bar). Torch runs on ``cfg.torch_threads`` threads (0: torch's default) while it trains: the
+    one place a run's thread count is set.
     """
+    with torch_threads(cfg.torch_threads):
+        return _train(cfg, run, on_progress, should_stop, list(callbacks))
+
+
+def _train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict[str, Any]], None] | None,
+           should_stop: Callable[[], bool] | None, callbacks: list[Callback]) -> TrainResult:
     start = time.perf_counter()
     algo = cfg.algo
-    if cfg.torch_threads > 0:
-        torch.set_num_threads(cfg.torch_threads)
     device = resolve_device(cfg.device)
     parts = build_parts(cfg, device)
     env = parts.env
@@ -179,48 +178,70 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict], None] | N
     steps_per_update = algo.num_steps * algo.num_envs
     session_steps, session_start = 0, time.perf_counter()
     saved_steps, saved_at = (steps if resumed else None), time.monotonic()
-    stopped = False
+    stopped = asked_stop = False
+    info = TrainInfo("start", steps, updates, algo.total_steps, time.perf_counter() - start, math.nan,
+                     parts=parts, rollout=buf)
+
+    def save_latest(state: dict[str, Any]) -> None:
+        ckpt.save(state, run.latest_checkpoint)
+        for callback in callbacks:
+            callback.on_checkpoint(replace(info, phase="checkpoint", checkpoint=run.latest_checkpoint))
+
     try:
+        for callback in callbacks:
+            callback.on_train_start(info)
         while steps < algo.total_steps:
-            if should_stop is not None and should_stop():  # an update boundary: the state is whole
+            # An update boundary: the state is whole, so a stop here resumes exactly.
+            if asked_stop or (should_stop is not None and should_stop()):
                 if steps > 0 and saved_steps != steps:
-                    ckpt.save(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates), run.latest_checkpoint)
+                    save_latest(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates))
                 stopped = True
                 break
             if algo.anneal_lr:
                 for group in parts.optimizer.param_groups:
                     group["lr"] = algo.learning_rate * (1.0 - steps / algo.total_steps)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             obs = collect(parts, buf, obs, stats)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
+            episodes = stats.read()
+            info = replace(info, phase="rollout", elapsed_s=t1 - start, rollout_s=t1 - t0, rollout_cpu_s=c1 - c0,
+                           update_s=math.nan, update_cpu_s=math.nan, episodes=episodes)
+            if callbacks and not call_all(callbacks, "on_rollout_end", info):
+                asked_stop = True  # after this rollout's update: stopping now would drop a collected rollout
+            t1, c1 = time.perf_counter(), time.process_time()  # the callbacks' own time is neither phase's
             losses = update(parts, buf, algo)
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
             steps += steps_per_update
             updates += 1
             check_finite(parts, losses, steps)
             session_steps += steps_per_update
             if algo.advantage == "nstep" and updates % algo.target_update_every == 0:
                 parts.target_critic.load_state_dict(parts.critic.state_dict())
-            episodes = stats.read()
             sps = session_steps / (time.perf_counter() - session_start)
+            losses["learning_rate"] = parts.optimizer.param_groups[0]["lr"]
+            info = replace(info, phase="update", steps=steps, updates=updates, elapsed_s=time.perf_counter() - start,
+                           sps=sps, update_s=t2 - t1, update_cpu_s=c2 - c1, metrics=losses)
             if updates % algo.log_every == 0:
-                timing = {"total_timesteps": steps, "updates": updates, "sps": sps, "rollout_s": t1 - t0,
-                          "update_s": t2 - t1}
-                losses["learning_rate"] = parts.optimizer.param_groups[0]["lr"]
+                timing = {"total_timesteps": steps, "updates": updates, "sps": sps, "rollout_s": info.rollout_s,
+                          "update_s": info.update_s}
                 log(logger, timing, episodes, losses)
             due = steps // algo.checkpoint_every > (steps - steps_per_update) // algo.checkpoint_every
             if due or time.monotonic() - saved_at >= CHECKPOINT_MAX_INTERVAL_S:
-                ckpt.save(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates), run.latest_checkpoint)
+                save_latest(ckpt.checkpoint(parts, cfg, obs, stats, steps, updates))
                 saved_steps, saved_at = steps, time.monotonic()
-                run.write_status("running", steps=steps, updates=updates)  # what a resume would start from
             if on_progress is not None:
                 on_progress({"steps": steps, "total_steps": algo.total_steps, "sps": sps,
                              "ep_return_mean": episodes.get("return", float("nan")), "updates": updates})
+            if callbacks and not call_all(callbacks, "on_update_end", info):
+                asked_stop = True
         if not stopped:
             final = ckpt.checkpoint(parts, cfg, obs, stats, steps, updates)
-            ckpt.save(final, run.latest_checkpoint)
+            save_latest(final)
             ckpt.save(final, run.final_checkpoint)
     finally:
         logger.close()
-    return TrainResult(steps, updates, stats.last.get("return", float("nan")), time.perf_counter() - start, resumed,
-                       stopped)
+    result = TrainResult(steps, updates, stats.last.get("return", float("nan")), time.perf_counter() - start,
+                         resumed, stopped)
+    for callback in callbacks:
+        callback.on_train_end(replace(info, elapsed_s=result.wall_s), result)
+    return result
