@@ -13,35 +13,32 @@ same evaluation episodes (every training team, ``eval_episodes`` each, fixed see
 (training wall time, evaluation excluded), wall time and env steps to the first evaluation at
 or above ``target``, best and final return, and the child's peak RSS. An env step is one joint
 action of one team (SB3 counts one per robot: its count is divided by the team size).
+
+capcli's side is the real trainer, ``ppo.train``, driven through its callbacks (``capcli.ppo.callbacks``): its
+log row and checkpoints are in its training wall time, as they are in every run it trains. The row, the
+greedy evaluation and the budget are in ``capcli.bench.budget``, the systems in ``capcli.bench.peer_systems``.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import os
 import resource
 import subprocess
 import sys
-import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 
 import torch
 
+from capcli.bench import peer_systems
+from capcli.bench.budget import DEFAULT_TARGET, ENV, TEAM_SIZE, Budget, GreedyEval, PeerRow
 from capcli.errors import UserError
 
-ENV = "hsn"
-TEAM_SIZE = 4
-DEFAULT_TARGET = -200.0
-"""Greedy training-teams return (HSN ``paper`` reward summed over the 81 steps, mean over the 5
-teams x 4 episodes) that the race times. On these episodes uniform random actions score -338,
-all-stop -348 and the best constant action (-x) -211, so -200 needs a policy that reacts to its
-observation. For scale: capcli's stochastic training-rollout return is -117 (CA(MLP)) / -139
-(CA+CC(GNN)) after 337k env steps and -98 / -66 after 2M."""
+__all__ = ["DEFAULT_TARGET", "ENV", "PEER_OF", "SYSTEMS", "TEAM_SIZE", "Budget", "GreedyEval", "PeerRow", "race",
+           "ratios", "return_at", "run_peers_bench", "run_system"]
 
 SYSTEMS = ("capcli-ca_cc_gnn", "capcli-ca_mlp", "benchmarl-mappo-mlp", "benchmarl-mappo-gnn", "sb3-ppo")
 PEER_OF = {"benchmarl-mappo-mlp": "capcli-ca_mlp", "benchmarl-mappo-gnn": "capcli-ca_cc_gnn",
@@ -53,275 +50,6 @@ _NEEDS = {
     "benchmarl-mappo-gnn": (("benchmarl", "torchrl"), ("torchrl", "torchrl"), ("torch_geometric", "torchrl")),
     "sb3-ppo": (("stable_baselines3", "peers"), ("supersuit", "pettingzoo"), ("pettingzoo", "pettingzoo")),
 }
-
-
-@dataclass
-class PeerRow:
-    system: str
-    status: str
-    """'ok', 'skipped' (an extra is missing: see ``reason``) or 'failed'."""
-    reason: str = ""
-    env_steps: int = 0
-    train_wall_s: float = 0.0
-    env_steps_per_s: float = 0.0
-    target: float = DEFAULT_TARGET
-    reached: bool = False
-    steps_to_target: int | None = None
-    wall_to_target_s: float | None = None
-    best_return: float = -math.inf
-    final_return: float = -math.inf
-    peak_rss_mb: float = 0.0
-    evals: int = 0
-    curve: list[tuple[int, float, float]] = field(default_factory=list)
-    """(env steps, training wall s, greedy return) after each update."""
-    start_return: float | None = None
-    """Greedy return of the untrained policy (evaluated before the first step)."""
-    setup_s: float = 0.0
-    """Building the system (config, env, networks) before its first step; not in train_wall_s."""
-    settings: str = ""
-
-
-# --- the one place that reaches into capcli's trainer (it may move) -------------------------------
-
-
-def _capcli_trainer():
-    """capcli's PPO pieces (the ones ``capcli bench train`` uses): compose, parts, rollout, update."""
-    from capcli.orchestration.config import compose
-    from capcli.ppo import build_parts, update
-    from capcli.ppo.rollout import EpisodeStats, Rollout, collect
-
-    return compose, build_parts, update, EpisodeStats, Rollout, collect
-
-
-# --- the shared greedy evaluation --------------------------------------------------------------
-
-
-class GreedyEval:
-    """Greedy play of every training team, ``episodes`` episodes each, on ``capcli.envs`` (fixed seed).
-
-    ``act(obs (B, N, obs_dim), team, adjacency (B, N, N)) -> actions (B, N) long``.
-    """
-
-    def __init__(self, env_name: str = ENV, episodes: int = 4, seed: int = 2023) -> None:
-        from capcli.envs import make_env, training_teams
-
-        teams = training_teams(env_name)
-        self.team = teams.repeat_interleave(episodes)
-        self.env = make_env(env_name, self.team.num_envs, teams.size, seed=seed)
-        self.seed = seed
-        self._make = (env_name, self.team.num_envs, teams.size)
-
-    @torch.inference_mode()
-    def __call__(self, act: Callable) -> float:
-        from capcli.envs import make_env
-
-        env = make_env(*self._make, seed=self.seed)  # the same starts every time
-        obs = env.reset(self.team)
-        total = torch.zeros(env.num_envs)
-        alive = torch.ones(env.num_envs, dtype=torch.bool)
-        for _ in range(env.max_steps):
-            actions = act(obs, self.team, env.adjacency).to(torch.long).reshape(env.num_envs, env.team_size)
-            result = env.step(actions)
-            total += torch.where(alive, result.reward, 0.0)
-            alive &= ~result.done
-            obs = result.obs
-            if not bool(alive.any()):
-                break
-        return float(total.mean())
-
-
-class Budget:
-    """Training wall clock (paused during evaluation), the budget, and the curve."""
-
-    def __init__(self, row: PeerRow, seconds: float, max_steps: int, evaluate: GreedyEval) -> None:
-        self.row, self.seconds, self.max_steps, self.evaluate = row, seconds, max_steps, evaluate
-        self.train_s = 0.0
-        self._created = self._since = time.perf_counter()
-
-    def start(self, act: Callable) -> None:
-        """Training begins: what came before (imports, config, building) is the setup time; the
-        untrained greedy policy's return is recorded (untimed) as ``start_return``."""
-        self.row.setup_s = round(time.perf_counter() - self._created, 3)
-        self.row.start_return = round(self.evaluate(act), 2)
-        self._since = time.perf_counter()
-
-    def checkpoint(self, env_steps: int, act: Callable) -> bool:
-        """Record an update; True while the budget lasts."""
-        now = time.perf_counter()
-        self.train_s += now - self._since
-        ret = self.evaluate(act)
-        row = self.row
-        row.curve.append((int(env_steps), round(self.train_s, 3), round(ret, 2)))
-        row.evals += 1
-        row.env_steps, row.train_wall_s = int(env_steps), round(self.train_s, 3)
-        row.best_return, row.final_return = max(row.best_return, ret), ret
-        if not row.reached and ret >= row.target:
-            row.reached, row.steps_to_target, row.wall_to_target_s = True, int(env_steps), round(self.train_s, 3)
-        self._since = time.perf_counter()
-        return self.train_s < self.seconds and env_steps < self.max_steps
-
-
-# --- the systems -------------------------------------------------------------------------------
-
-
-def _train_capcli(arch: str, budget: Budget, seed: int) -> str:
-    compose, build_parts, update, EpisodeStats, Rollout, collect = _capcli_trainer()
-    cfg = compose([f"env={ENV}", f"arch={arch}", f"seed={seed}"])
-    algo = cfg.algo
-    parts = build_parts(cfg, torch.device("cpu"))
-    env = parts.env
-    buf = Rollout.allocate(algo.num_steps, algo.num_envs, cfg.env.team_size, env.obs_dim, env.cap_dim, parts.device)
-    stats = EpisodeStats(algo.num_envs, env.metric_names, parts.device)
-    obs = env.reset(parts.resampler.team)
-
-    def act(o, team, adjacency):
-        return parts.actor(o, team, adjacency).argmax(-1)
-
-    steps = 0
-    budget.start(act)
-    while True:
-        obs = collect(parts, buf, obs, stats)
-        update(parts, buf, algo)
-        steps += algo.num_envs * algo.num_steps
-        if not budget.checkpoint(steps, act):
-            break
-    return (f"capcli PPO, {arch}, {algo.num_envs} envs x {algo.num_steps} steps per update, {algo.update_epochs} "
-            f"epochs x {algo.num_minibatches} minibatches, lr {algo.learning_rate}, GAE {algo.gae_lambda}")
-
-
-class _Stop(Exception):
-    pass
-
-
-def _train_benchmarl(gnn: bool, budget: Budget, seed: int, tmp: str, quick: bool = False) -> str:
-    from benchmarl.algorithms import MappoConfig
-    from benchmarl.experiment import Experiment, ExperimentConfig
-    from benchmarl.experiment.callback import Callback
-    from benchmarl.models import MlpConfig
-    from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from capcli.interop.torchrl import capcli_task
-
-    config = ExperimentConfig.get_from_yaml()
-    config.max_n_iters, config.max_n_frames = 10**6, None
-    config.on_policy_n_envs_per_worker = 60  # BenchMARL's VMAS setting
-    if quick:  # tests: tiny iterations
-        config.on_policy_n_envs_per_worker, config.on_policy_collected_frames_per_batch = 4, 324
-        config.on_policy_n_minibatch_iters, config.on_policy_minibatch_size = 1, 162
-    config.loggers, config.create_json, config.evaluation, config.render = [], False, False, False
-    config.checkpoint_interval, config.checkpoint_at_end = 0, False
-    config.save_folder = tmp
-    mlp = MlpConfig.get_from_yaml()
-    if gnn:
-        import torch_geometric
-        from benchmarl.models import GnnConfig, SequenceModelConfig
-
-        model = SequenceModelConfig(
-            model_configs=[
-                GnnConfig(topology="full", self_loops=False, gnn_class=torch_geometric.nn.conv.GraphConv,
-                          gnn_kwargs={"aggr": "add"}),
-                MlpConfig(num_cells=[256, 256], activation_class=torch.nn.Tanh, layer_class=torch.nn.Linear),
-            ],
-            intermediate_sizes=[64],
-        )
-    else:
-        model = mlp
-    task = capcli_task(ENV, team_size=TEAM_SIZE)
-    holder: dict = {}
-
-    def act(o, team, adjacency):
-        from capcli.policies.features import Extra, actor_inputs
-
-        x = actor_inputs(Extra.CAPABILITY, o, team, team.capabilities.shape[-1])
-        td = TensorDict({"agents": TensorDict({"observation": x}, batch_size=x.shape[:2]),
-                         "state": x.reshape(x.shape[0], -1)}, batch_size=x.shape[:1])
-        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            return holder["exp"].policy(td).get(("agents", "action"))
-
-    class Race(Callback):
-        def on_train_end(self, training_td, group):
-            if not budget.checkpoint(self.experiment.total_frames, act):
-                raise _Stop
-
-    exp = Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(), model_config=model,
-                     critic_model_config=mlp, seed=seed, config=config)
-    holder["exp"] = exp
-    race_cb = Race()  # added after construction: BenchMARL pickles the callbacks it is given
-    race_cb.experiment = exp
-    exp.callbacks.append(race_cb)
-    budget.start(act)
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):  # its "Experiment failed" line on our stop
-            exp.run()
-    except _Stop:
-        pass
-    return (f"BenchMARL {_version('benchmarl')} MAPPO defaults ({'GNN(GraphConv, full)+MLP' if gnn else 'MLP'} "
-            f"actor, MLP critic on state), {config.on_policy_n_envs_per_worker} envs, "
-            f"{config.on_policy_collected_frames_per_batch} frames per iteration")
-
-
-def _train_sb3(budget: Budget, seed: int, copies: int = 16) -> str:
-    import supersuit as ss
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import VecMonitor
-
-    from capcli.interop.pettingzoo import parallel_env
-    from capcli.policies.features import Extra, actor_inputs
-
-    env = parallel_env(ENV, team_size=TEAM_SIZE, seed=seed, flatten=True, arch="ca_mlp")
-    venv = ss.pettingzoo_env_to_vec_env_v1(env)
-    venv = ss.concat_vec_envs_v1(venv, copies, num_cpus=0, base_class="stable_baselines3")
-    # SuperSuit 3.11's ConcatVecEnv has no seed() for SB3 to call: seed copy i with seed + i here
-    # (each copy then continues its own episode stream), and SB3's own RNGs below.
-    venv.venv.reset(seed=seed)
-    set_random_seed(seed)
-    venv = VecMonitor(venv)
-    n_steps = 81
-    model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_steps * copies * TEAM_SIZE // 4, n_epochs=4,
-                learning_rate=5e-4, ent_coef=0.01, gae_lambda=0.95, gamma=0.99, verbose=0,
-                device="cpu")
-
-    def act(o, team, adjacency):
-        x = actor_inputs(Extra.CAPABILITY, o, team, team.capabilities.shape[-1])
-        actions, _ = model.predict(x.reshape(-1, x.shape[-1]).numpy(), deterministic=True)
-        return torch.as_tensor(actions)
-
-    class Checkpoint(BaseCallback):
-        """Evaluate after each update (SB3 has no after-train hook: at the start of the next rollout)."""
-
-        def __init__(self):
-            super().__init__()
-            self.updates = 0
-            self.go = True
-
-        def _on_rollout_start(self) -> None:
-            if self.num_timesteps > 0:
-                self.go = budget.checkpoint(self.num_timesteps // TEAM_SIZE, act)
-
-        def _on_step(self) -> bool:
-            return self.go
-
-    cb = Checkpoint()
-    budget.start(act)
-    model.learn(total_timesteps=10**12, callback=cb)
-    if cb.go:  # stopped by SB3 itself, not by the budget: record the last update
-        budget.checkpoint(model.num_timesteps // TEAM_SIZE, act)
-    venv.close()
-    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, parameter sharing via SuperSuit "
-            f"{_version('supersuit')} agents-as-envs ({copies} envs x {TEAM_SIZE} robots), n_steps {n_steps}, "
-            f"4 epochs x 4 minibatches, lr 5e-4; decentralised critic (own observation)")
-
-
-def _version(dist: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(dist)
-    except PackageNotFoundError:
-        return "?"
 
 
 def missing_extra(system: str) -> str:
@@ -345,12 +73,12 @@ def run_system(system: str, seconds: float, max_steps: int, target: float, seed:
     budget = Budget(row, seconds, max_steps, GreedyEval(ENV, eval_episodes))
     try:
         if system.startswith("capcli-"):
-            row.settings = _train_capcli(system.removeprefix("capcli-"), budget, seed)
+            row.settings = peer_systems.train_capcli(system.removeprefix("capcli-"), budget, seed)
         elif system.startswith("benchmarl-"):
             with tempfile.TemporaryDirectory() as tmp:
-                row.settings = _train_benchmarl(system.endswith("gnn"), budget, seed, tmp, quick)
+                row.settings = peer_systems.train_benchmarl(system.endswith("gnn"), budget, seed, tmp, quick)
         elif system == "sb3-ppo":
-            row.settings = _train_sb3(budget, seed, copies=2 if quick else 16)
+            row.settings = peer_systems.train_sb3(budget, seed, copies=2 if quick else 16)
         else:
             raise ValueError(f"unknown system {system!r}; expected one of {list(SYSTEMS)}")
     except ValueError:
