@@ -8,7 +8,7 @@ from __future__ import annotations
 import functools
 import os
 from pathlib import Path
-from typing import Optional
+from typing import Optional, overload
 
 import typer
 from typer.core import TyperCommand, TyperOption
@@ -19,7 +19,8 @@ from capcli.errors import UserError
 # Typer 0.29 shows every bool option with a type (`--force <bool>`, even `--help <bool>`); a flag takes
 # no value, so its help shows the flag alone.
 _display_type = TyperOption.display_type_rich
-TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else _display_type(self, ctx)
+# (a patch of Typer's own method, on purpose: the one type: ignore of its kind)
+TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else _display_type(self, ctx)  # type: ignore[method-assign]
 
 app = typer.Typer(
     help="Train, evaluate and report heterogeneous multi-robot policies (capability awareness & communication).",
@@ -91,6 +92,18 @@ def stops_cleanly(what: str):
     return decorate
 
 
+@overload
+def _csv_ints(text: str, what: str) -> list[int]: ...
+
+
+@overload
+def _csv_ints(text: None, what: str) -> None: ...
+
+
+@overload
+def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]: ...
+
+
 def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]:
     if text is None:
         return None
@@ -132,7 +145,7 @@ def _train_epilog() -> str:
 
 
 class _TrainCommand(TyperCommand):
-    def format_help(self, ctx, formatter) -> None:  # type: ignore[no-untyped-def]
+    def format_help(self, ctx, formatter) -> None:
         self.epilog = _train_epilog()
         super().format_help(ctx, formatter)
 

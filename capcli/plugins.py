@@ -64,7 +64,7 @@ def _from_mapping(cls: type, fields: Mapping[str, Any], where: str) -> Any:
     return cls(**values)
 
 
-def check_spec(cls: type, obj: Any, where: str, name: str | None = None) -> Any:
+def check_spec(cls: type[ArchSpec] | type[EnvSpec], obj: Any, where: str, name: str | None = None) -> Any:
     """``obj`` as a checked ``cls`` (``ArchSpec`` or ``EnvSpec``); ``PluginError`` naming ``where`` otherwise.
     ``name``: the name it was asked for (an entry point's), which it must carry."""
     if callable(obj) and not isinstance(obj, (type, ArchSpec, EnvSpec)):

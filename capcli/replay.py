@@ -89,8 +89,9 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
     return out
 
 
-_SUMMARY_FIELDS = {"steps": int, "team_index": int, "team_size": int, "return": (int, float),
-                   "log_time_start": int, "log_time_end": int, "capabilities": list}
+_SUMMARY_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "steps": int, "team_index": int, "team_size": int, "return": (int, float), "log_time_start": int,
+    "log_time_end": int, "capabilities": list}
 
 
 def _summary_problem(summary: dict[str, Any]) -> str:
@@ -197,7 +198,7 @@ def draw(env: str, world: dict[str, Any] | None, frames: Frames, title: str, out
         for disc, centre in zip(discs, xy):
             disc.center = tuple(centre)
         robots.set_offsets(xy)
-        robots.set_facecolors([_fill(env, scene, palette[i], load, robot_colour)
+        robots.set_facecolor([_fill(env, scene, palette[i], load, robot_colour)
                                for i, load in enumerate(frames.loads[t])])
         step_text.set_text(f"step {t}/{frames.num_steps}" + (_load_key() if scene.load_colours else ""))
         return [*trails, *discs, robots, *labels, step_text]

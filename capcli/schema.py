@@ -294,7 +294,7 @@ def config_type_problem(config: dict, cls: type = TrainConfig, prefix: str = "")
         if f.name not in config:
             continue
         key, value, hint = f"{prefix}{f.name}", config[f.name], hints[f.name]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):  # a nested group (a class, not an instance)
             if not isinstance(value, dict):
                 return f"{key} is {value!r}, not a mapping of {key}.* settings"
             if problem := config_type_problem(value, hint, f"{key}."):
@@ -323,4 +323,4 @@ def _type_name(hint: object) -> str:
 
     options = typing.get_args(hint) if typing.get_origin(hint) is typing.Union else (hint,)
     names = {bool: "true or false", int: "an integer", float: "a number", str: "text", type(None): "null"}
-    return " or ".join(names.get(t, str(t)) for t in options)  # type: ignore[call-overload]
+    return " or ".join(names.get(t, str(t)) for t in options)

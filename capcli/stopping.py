@@ -24,9 +24,11 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 EXIT_CODE = 128 + signal.SIGTERM
 """143: the status a shell, Slurm and Kubernetes report for a process ended by SIGTERM."""
@@ -99,12 +101,16 @@ def _handler(signum: int, frame: object) -> None:
 _NOT_INSTALLED = object()
 
 
-def _install(signals: tuple[int, ...]) -> dict[int, object]:
+_Handler = Callable[[int, FrameType | None], Any] | int
+"""What ``signal.signal`` takes and ``getsignal`` gives back (a function, SIG_DFL or SIG_IGN)."""
+
+
+def _install(signals: tuple[int, ...]) -> dict[int, _Handler]:
     """Route ``signals`` to ``_handler``; returns what to restore (nothing off the main thread, where Python
     cannot set handlers: a job run in a thread is stopped by its process's own handling)."""
     if threading.current_thread() is not threading.main_thread():
         return {}
-    previous = {}
+    previous: dict[int, _Handler] = {}
     for sig in signals:
         old = signal.getsignal(sig)
         if sig == signal.SIGINT and old is signal.SIG_IGN:
@@ -114,9 +120,9 @@ def _install(signals: tuple[int, ...]) -> dict[int, object]:
     return previous
 
 
-def _restore(previous: dict[int, object]) -> None:
+def _restore(previous: dict[int, _Handler]) -> None:
     for sig, handler in previous.items():
-        signal.signal(sig, handler)  # type: ignore[arg-type]
+        signal.signal(sig, handler)
 
 
 @contextmanager

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from typing import TypedDict
 
 import torch
 
@@ -63,7 +64,13 @@ def _thread_counts() -> tuple[int, ...]:
     return (1,) if default == 1 else (1, default)
 
 
-QUICK = {"seconds": 2.0, "batch_sizes": (1, 1024), "threads": (1,)}
+class _Quick(TypedDict):
+    seconds: float
+    batch_sizes: tuple[int, ...]
+    threads: tuple[int, ...]
+
+
+QUICK: _Quick = {"seconds": 2.0, "batch_sizes": (1, 1024), "threads": (1,)}
 """``--quick``: one torch thread, two batch sizes, 2 s a row: a reading in about 10 s."""
 
 

@@ -179,13 +179,14 @@ def ratios(rows: Sequence[PeerRow]) -> list[dict]:
         if p is None or c is None or p.status != "ok" or c.status != "ok":
             continue
         at = return_at(c, p.env_steps)
+        # reached implies the target's step and wall time are set; a 0 (reached at once) gives no ratio
+        wall = (p.wall_to_target_s, c.wall_to_target_s) if p.reached and c.reached else (None, None)
+        steps = (p.steps_to_target, c.steps_to_target) if p.reached and c.reached else (None, None)
         out.append({
             "capcli": mine, "peer": peer,
             "env_steps_per_s": round(c.env_steps_per_s / p.env_steps_per_s, 1) if p.env_steps_per_s else None,
-            "wall_to_target": (round(p.wall_to_target_s / c.wall_to_target_s, 1)
-                               if p.reached and c.reached and c.wall_to_target_s else None),
-            "env_steps_to_target": (round(p.steps_to_target / c.steps_to_target, 2)
-                                    if p.reached and c.reached and c.steps_to_target else None),
+            "wall_to_target": round(wall[0] / wall[1], 1) if wall[0] is not None and wall[1] else None,
+            "env_steps_to_target": round(steps[0] / steps[1], 2) if steps[0] is not None and steps[1] else None,
             "peer_env_steps": p.env_steps, "peer_final_return": p.final_return,
             "capcli_return_at_peer_steps": None if at is None else round(at, 1),
         })

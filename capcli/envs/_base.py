@@ -39,6 +39,9 @@ class BatchedEnv:
     max_steps: int
     metric_names: tuple[str, ...]
     final_metrics: tuple[str, ...] = ()
+    # state every subclass keeps (set in its __init__ and _reset_state), read by the shared views below
+    _pos: torch.Tensor
+    _vel: torch.Tensor
     variants: tuple[str, ...] = ("paper", "reference")
     cap_low: float
     cap_high: float
@@ -161,6 +164,10 @@ class BatchedEnv:
         return _rng.episode_keys(self.seed, self._env_index, self._episode, stream)
 
     def _reset_state(self, mask: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def observe(self) -> torch.Tensor:
+        """(B, N, obs_dim) observations of the current state (each subclass's own)."""
         raise NotImplementedError
 
     def _refresh(self) -> None:

@@ -75,6 +75,8 @@ class Env(Protocol):
     cap_dim: int
     max_steps: int
     metric_names: tuple[str, ...]
+    final_metrics: tuple[str, ...]
+    """Metrics whose episode value is the last step's (HMT's quota met), not the per-step mean."""
     device: torch.device
 
     @property

@@ -75,7 +75,7 @@ def env_seed(split_seed: int, split: str, size: int) -> int:
     return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> 1)
 
 
-def _check(options: EvalOptions) -> list[int] | None:
+def _check(options: EvalOptions) -> list[int]:
     if options.split not in study.SPLITS:
         raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(study.SPLITS)}")
     if options.env is not None and registry.find_env(options.env) is None:

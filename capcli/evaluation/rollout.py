@@ -11,11 +11,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch import nn
 
 from capcli.envs.api import Team
 from capcli.envs.summary import summary_columns
 from capcli.policies import act
+from capcli.policies.protocol import Actor
 from capcli.store.episodes import EpisodeSteps
 
 
@@ -54,14 +54,16 @@ class Rollouts:
 
 @torch.no_grad()
 def rollout(
-    env: Any, actor: nn.Module, team: Team, greedy: bool = True, generator: torch.Generator | None = None
+    env: Any, actor: Actor, team: Team, greedy: bool = True, generator: torch.Generator | None = None
 ) -> Rollouts:
     """Reset ``env`` with ``team`` and step it until every env's episode has ended."""
     B, device = env.num_envs, env.device
     obs = env.reset(team)
     quotas = env.quotas.clone() if hasattr(env, "quotas") else None
     positions, velocities, loads = [env.positions.clone()], [env.velocities.clone()], [env.loads.clone()]
-    rewards, actions, metrics = [], [], {name: [] for name in env.metric_names}
+    rewards: list[torch.Tensor] = []
+    actions: list[torch.Tensor] = []
+    metrics: dict[str, list[torch.Tensor]] = {name: [] for name in env.metric_names}
     length = torch.zeros(B, dtype=torch.long, device=device)
     terminated = torch.zeros(B, dtype=torch.bool, device=device)
     running = torch.ones(B, dtype=torch.bool, device=device)

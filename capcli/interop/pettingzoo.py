@@ -124,6 +124,8 @@ class CapcliParallelEnv(ParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def _inputs(self) -> torch.Tensor:
+        if self._obs is None:
+            raise RuntimeError("reset() the env before stepping or observing it (the PettingZoo API's order)")
         return self.observer.inputs(self._obs, self.teams.team)[0]
 
     def _observations(self) -> dict[str, Any]:

@@ -131,9 +131,10 @@ def resolve_ray_address(address: str, env: Mapping[str, str] | None = None) -> t
     if env.get("RAY_ADDRESS"):
         address = env["RAY_ADDRESS"]
     if address == "auto":
-        address = _current_cluster(env)
-        if address is None:
+        current = _current_cluster(env)
+        if current is None:
             return None
+        address = current
     address = address.removeprefix("ray://").removeprefix("http://").removeprefix("https://")
     host, _, port = address.rpartition(":")
     if not host:

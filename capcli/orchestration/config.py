@@ -128,7 +128,7 @@ def to_train_config(cfg: DictConfig | dict[str, Any]) -> TrainConfig:
     from capcli.schema import ArchConfig, arch_config_class
 
     node = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
-    node = OmegaConf.masked_copy(node, [k for k in node.keys() if k != "hydra"])
+    node = OmegaConf.masked_copy(node, [str(k) for k in node.keys() if k != "hydra"])
     name = OmegaConf.select(node, "arch.name", default=None)
     schema = OmegaConf.structured(TrainConfig)
     if isinstance(name, str) and registry.find_arch(name) is not None:  # else __post_init__ names the problem

@@ -235,7 +235,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 outcome["error"] = problem
                 return outcome
             write_config(run.path, cfg)
-            extension = {} if extended_from is None else {"extended_from": extended_from}
+            extension: dict[str, Any] = {} if extended_from is None else {"extended_from": extended_from}
             if cfg.sweep_keys:
                 extension["setting"] = setting_of(cfg)
             from capcli import registry
@@ -268,9 +268,10 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                                  error=note)
                 outcome.update(status="interrupted", steps=steps, wall_s=wall, error=note)
                 return outcome
+            returned: dict[str, Any] = {"return": result.ep_return_mean}  # a keyword Python reserves
             run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
-                             finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **{"return": result.ep_return_mean})
-            outcome.update(status="done", steps=result.steps, wall_s=wall, **{"return": result.ep_return_mean})
+                             finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **returned)
+            outcome.update(status="done", steps=result.steps, wall_s=wall, **returned)
             return outcome
     except RunLockedError as err:
         outcome.update(status="locked", error=str(err))

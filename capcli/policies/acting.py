@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from capcli.envs.api import Team
+from capcli.policies.protocol import Actor
 from capcli.policies.registry import arch_config, build_actor
 
 
@@ -18,13 +18,13 @@ def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = Non
     return (logits + gumbel).argmax(-1)
 
 
-def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> tuple[nn.Module, dict]:
+def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> tuple[Actor, dict]:
     """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta."""
     ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
     return actor_from_checkpoint(ckpt, device), ckpt["meta"]
 
 
-def actor_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> nn.Module:
+def actor_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> Actor:
     """The trained actor of a loaded checkpoint (eval mode, on ``device``)."""
     meta = ckpt["meta"]
     # ``arch_config`` holds every setting (an architecture's own too); older checkpoints name hidden, aggregation
@@ -37,7 +37,7 @@ def actor_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> nn.
 
 
 @torch.no_grad()
-def act(actor: nn.Module, obs: torch.Tensor, team: Team, adjacency: torch.Tensor, *, greedy: bool = True,
+def act(actor: Actor, obs: torch.Tensor, team: Team, adjacency: torch.Tensor, *, greedy: bool = True,
         generator: torch.Generator | None = None) -> torch.Tensor:
     """Actions ``(B, N)`` long: argmax of the logits, or samples drawn with ``generator``."""
     logits = actor(obs, team, adjacency)

@@ -9,9 +9,11 @@ composition. An actor is also a ``torch.nn.Module`` (parameters, state dict, ``e
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from collections.abc import Iterator, Mapping
+from typing import Any, Protocol, Self, runtime_checkable
 
 import torch
+from torch import nn
 
 from capcli.envs.api import Team
 
@@ -33,3 +35,15 @@ class Actor(Protocol):
     def __call__(self, obs: torch.Tensor, team: Team, adjacency: torch.Tensor) -> torch.Tensor:
         """``forward_inputs(inputs(obs, team), adjacency)``: logits ``(B, N, 5)``."""
         ...
+
+    # The torch.nn.Module methods capcli calls on an actor (training, checkpoints, evaluation); every Module
+    # has them, so a Module with the three methods above satisfies the whole protocol.
+    def parameters(self, recurse: bool = True) -> Iterator[nn.Parameter]: ...
+
+    def state_dict(self, *, prefix: str = "", keep_vars: bool = False) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any: ...
+
+    def eval(self) -> Self: ...
+
+    def to(self, device: str | torch.device) -> Self: ...

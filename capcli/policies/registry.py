@@ -9,10 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from torch import nn
-
 from capcli import registry
 from capcli.policies.critic import CentralCritic
+from capcli.policies.protocol import Actor
 from capcli.specs import ArchSpec, resolve
 
 ARCHS: dict[str, ArchSpec] = {spec.name: spec for spec in registry.BUILTIN_ARCHS}
@@ -31,13 +30,13 @@ def arch_config(arch: str, **settings: Any) -> Any:
     return arch_config_class(arch)(name=arch, **settings)
 
 
-def build_actor(config: Any, obs_dim: int, cap_dim: int) -> nn.Module:
+def build_actor(config: Any, obs_dim: int, cap_dim: int) -> Actor:
     """The shared actor of ``config.name`` with its settings (``capcli.policies.protocol.Actor``)."""
     return resolve(get_arch(config.name).builder)(obs_dim, cap_dim, config)
 
 
 def make_actor(arch: str, obs_dim: int, cap_dim: int, hidden: int = 64, aggregation: str = "paper",
-               **settings: Any) -> nn.Module:
+               **settings: Any) -> Actor:
     """The shared actor of ``arch``: ``forward(obs (B,N,obs_dim), team, adjacency (B,N,N) bool) -> logits (B,N,5)``.
     ``settings``: an architecture's own hyper-parameters (its config class's fields)."""
     return build_actor(arch_config(arch, hidden=hidden, aggregation=aggregation, **settings), obs_dim, cap_dim)

@@ -19,6 +19,14 @@ is written there, no final.pt, and ``TrainResult.stopped`` is set, exactly as a 
 continues from it and ends with the weights of an uninterrupted run). A stop asked at the update that reaches
 ``algo.total_steps`` changes nothing: the run is finished.
 
+For example, stop once the training episodes' mean return passes -100 (the run is then left resumable)::
+
+    class StopAtReturn(Callback):
+        def on_update_end(self, info: TrainInfo) -> bool:
+            return not info.episodes.get("return", -math.inf) > -100.0
+
+    result = ppo.train(compose(["env=hsn", "arch=ca_mlp"]), RunDir(path), callbacks=[StopAtReturn()])
+
 ``info.parts`` and ``info.rollout`` are the trainer's live objects, to read (evaluate the actor, time the
 networks on the rollout's shapes), never to change: whatever a callback changes in them changes the run.
 """

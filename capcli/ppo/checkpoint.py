@@ -101,7 +101,9 @@ def load(path: Path, device: torch.device) -> dict:
 
 def rng_state(generator: torch.Generator) -> dict[str, Any]:
     """Every random stream the training loop may touch, in weights_only-loadable form."""
-    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    np_state = np.random.get_state()  # the legacy tuple (legacy=True, the default), never the dict form
+    assert isinstance(np_state, tuple)
+    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np_state
     py_version, py_state, py_gauss = random.getstate()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),

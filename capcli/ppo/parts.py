@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 
 from capcli.envs import make_env
 from capcli.envs.api import Env
 from capcli.envs.teams import TeamResampler
-from capcli.policies import get_arch, make_critic
+from capcli.policies import CentralCritic, get_arch, make_critic
+from capcli.policies.protocol import Actor
 from capcli.policies.registry import build_actor
 from capcli.schema import ADVANTAGES, AlgoConfig, TrainConfig
 
@@ -71,9 +71,9 @@ class Parts:
 
     env: Env
     resampler: TeamResampler
-    actor: nn.Module
-    critic: nn.Module
-    target_critic: nn.Module
+    actor: Actor
+    critic: CentralCritic
+    target_critic: CentralCritic
     optimizer: torch.optim.Optimizer
     generator: torch.Generator
     """Action sampling and minibatch shuffling (checkpointed)."""

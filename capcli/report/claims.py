@@ -297,14 +297,16 @@ def run_check(claim: Claim, check: Check, lookup: SeedLookup, with_ci: bool = Tr
     problems = _data_problems(claim, check.a, check.metric, lookup) + _data_problems(
         claim, check.b, check.metric, lookup
     )
-    xs = [lookup.get((claim.env, claim.split, s, check.a, check.metric)) for s in claim.sizes]
-    ys = [lookup.get((claim.env, claim.split, s, check.b, check.metric)) for s in claim.sizes]
+    found_x = [lookup.get((claim.env, claim.split, s, check.a, check.metric)) for s in claim.sizes]
+    found_y = [lookup.get((claim.env, claim.split, s, check.b, check.metric)) for s in claim.sizes]
     higher = METRIC_BY_COLUMN[check.metric].higher_is_better
     if check.kind == "better":
         statistic = "P(A > B)"
     else:
         statistic = "mean(B) - mean(A)" if check.kind == "no_worse" and higher else "mean(A) - mean(B)"
-    if any(v is None for v in xs + ys):
+    xs = [x for x in found_x if x is not None]
+    ys = [y for y in found_y if y is not None]
+    if len(xs) < len(found_x) or len(ys) < len(found_y):  # a size without scores: nothing to test
         return CheckResult(check, statistic, None, INCONCLUSIVE, problems)
     margin = None
     if check.kind == "no_worse":  # B is the reference
@@ -332,10 +334,11 @@ def _p(x: float | None) -> str:
 
 def decide(claim: Claim, checks: list[CheckResult]) -> ClaimResult:
     """The claim's verdict from its checks' p-values: IUT for "holds", Holm for "does not hold"."""
-    tested = [r for r in checks if r.p_fails is not None]
-    for r, adjusted in zip(tested, holm([r.p_fails for r in tested])):
+    # _tests sets both p-values or neither
+    tested = [(r, r.p_holds, r.p_fails) for r in checks if r.p_holds is not None and r.p_fails is not None]
+    for (r, p_holds, _), adjusted in zip(tested, holm([p_fails for _, _, p_fails in tested])):
         r.p_fails_holm = adjusted
-        r.verdict = HOLDS if r.p_holds <= ALPHA else FAILS if adjusted <= ALPHA else INCONCLUSIVE
+        r.verdict = HOLDS if p_holds <= ALPHA else FAILS if adjusted <= ALPHA else INCONCLUSIVE
     verdicts = {r.verdict for r in checks}
     verdict = HOLDS if verdicts == {HOLDS} else FAILS if FAILS in verdicts else INCONCLUSIVE
     reasons = []

@@ -122,8 +122,10 @@ def group_styles(groups: Groups) -> Iterator[None]:
     try:
         yield
     finally:
-        spec.ARCH_LABEL.clear(), spec.ARCH_LABEL.update(saved[0])
-        spec.ARCH_COLOUR.clear(), spec.ARCH_COLOUR.update(saved[1])
+        spec.ARCH_LABEL.clear()
+        spec.ARCH_LABEL.update(saved[0])
+        spec.ARCH_COLOUR.clear()
+        spec.ARCH_COLOUR.update(saved[1])
         spec.EXTRA_ORDER = saved[2]
 
 

@@ -129,18 +129,19 @@ def _box_panel(ax, frame: pd.DataFrame, metric: str, archs: list[str]) -> None:
         ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         ax.set_xticks([])
         return
-    s = BoxStats(*map(np.array, zip(*stats)))
+    # one array per statistic over the boxes (BoxStats holds one box's floats)
+    q1, median, q3, whislo, whishi, mean = (np.array(column) for column in zip(*stats))
     x = np.arange(1, len(present) + 1, dtype=float)
     half, cap = BOX_WIDTH / 2, BOX_WIDTH / 4
-    corners = [[(i - half, lo), (i + half, lo), (i + half, hi), (i - half, hi)] for i, lo, hi in zip(x, s.q1, s.q3)]
+    corners = [[(i - half, lo), (i + half, lo), (i + half, hi), (i - half, hi)] for i, lo, hi in zip(x, q1, q3)]
     ax.add_collection(PolyCollection(corners, facecolors=[arch_colour(a) for a in present], edgecolors="black",
                                      linewidths=1.0, zorder=2), autolim=True)
-    ax.plot(_segments(x, x), _segments(s.q1, s.whislo), _segments(x, x), _segments(s.q3, s.whishi),
-            _segments(x - cap, x + cap), _segments(s.whislo, s.whislo),
-            _segments(x - cap, x + cap), _segments(s.whishi, s.whishi), color="black", lw=1.0, zorder=2)
-    ax.plot(_segments(x - half, x + half), _segments(s.median, s.median), color="black", lw=1.0, zorder=2.1)
+    ax.plot(_segments(x, x), _segments(q1, whislo), _segments(x, x), _segments(q3, whishi),
+            _segments(x - cap, x + cap), _segments(whislo, whislo),
+            _segments(x - cap, x + cap), _segments(whishi, whishi), color="black", lw=1.0, zorder=2)
+    ax.plot(_segments(x - half, x + half), _segments(median, median), color="black", lw=1.0, zorder=2.1)
     ax.plot(
-        x, s.mean, ls="none", marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4, zorder=2.1
+        x, mean, ls="none", marker="o", markerfacecolor="white", markeredgecolor="black", markersize=4, zorder=2.1
     )
     ax.set_xlim(0.5, len(present) + 0.5)
     ax.set_xticks(x, [arch_label(a) for a in present], rotation=30, ha="right", fontsize=8)

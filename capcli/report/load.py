@@ -260,7 +260,7 @@ def _read_setups(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
             data.records[run.name] = {}
         _register_plugins(run, data.records[run.name])
         config, problem = read_config(run)
-        if problem:
+        if config is None:  # then problem says why
             data.bad_configs[run.name] = problem
         else:
             configs[run.name] = config

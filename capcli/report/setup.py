@@ -265,13 +265,16 @@ def render_setups(setups: dict[str, EnvSetup]) -> str:
 
     def budget(s: EnvSetup) -> str:
         text = f"{_steps(s.budget)} env steps per run"
-        if s.paper_budget:
-            text += f" = {_percent(s.budget_share)} of the paper's {_steps(s.paper_budget)}"
+        if s.paper_budget and (share := s.budget_share) is not None:
+            text += f" = {_percent(share)} of the paper's {_steps(s.paper_budget)}"
         return text + (" (**preliminary**)" if s.preliminary else "")
 
     add("training budget", budget)
+    def algo_value(fn: Callable[[dict[str, Any]], str]) -> Callable[[EnvSetup], str]:
+        return lambda s: fn({k.split(".", 1)[1]: v for k, v in s.setup.items() if k.startswith("algo.")})
+
     for label, fn in ALGO_SHOWN:
-        add(label, lambda s, fn=fn: fn({k.split(".", 1)[1]: v for k, v in s.setup.items() if k.startswith("algo.")}))
+        add(label, algo_value(fn))
     add("env rules (variant)", lambda s: f"`{s.setup.get('env.variant')}`")
     add("env options", lambda s: ", ".join(f"{k.split('.', 1)[1]}={s.setup[k]}" for k in sorted(s.setup)
                                            if k.startswith("env.") and k not in ("env.variant",

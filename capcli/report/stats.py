@@ -234,7 +234,10 @@ def probability_of_improvement(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray
     tasks = len(xs)
 
     def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        return sum(_prob_greater(samples[t], samples[tasks + t]) for t in range(tasks)) / tasks
+        total = np.zeros(())  # an array from the start (sum()'s 0 + x is the same number, but an int to a checker)
+        for t in range(tasks):
+            total = total + _prob_greater(samples[t], samples[tasks + t])
+        return total / tasks
 
     estimate = float(statistic(*xs, *ys))
     low, high = bootstrap_ci([*xs, *ys], statistic)
@@ -319,7 +322,9 @@ def _combined_null(nulls: list[np.ndarray], rng: np.random.Generator) -> np.ndar
         for n in nulls:  # every combination of the tasks' relabellings
             total = (total[:, None] + n[None, :]).ravel()
     else:
-        total = sum(rng.choice(n, N_PERMUTATIONS) for n in nulls)
+        total = np.zeros(N_PERMUTATIONS)
+        for n in nulls:  # in this order: the same draws as ever
+            total = total + rng.choice(n, N_PERMUTATIONS)
     return total / len(nulls)
 
 

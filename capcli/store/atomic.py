@@ -42,7 +42,7 @@ def remove_stale_temps(path: str | Path) -> list[Path]:
     import time
 
     path = Path(path)
-    host, removed = socket.gethostname(), []
+    host, removed = socket.gethostname(), list[Path]()
     try:
         candidates = list(path.parent.glob(f".{glob_escape(path.name)}.*.tmp"))
     except OSError:

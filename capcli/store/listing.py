@@ -20,7 +20,7 @@ def print_runs(store: Path) -> None:
     if not runs:
         Console(width=max(120, Console().width)).print(f"no runs in {store}")
         return
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for run in runs:
         status = run.status
         try:
@@ -43,7 +43,8 @@ def print_runs(store: Path) -> None:
                 steps = 0
         rows.append((run.experiment, run.env, run.arch, run.setting or "-", str(run.seed), status, f"{steps:,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
-    columns = ("experiment", "env", "arch", "setting", "seed", "status", "steps", "last return", "updated", "note")
+    columns: tuple[str, ...] = ("experiment", "env", "arch", "setting", "seed", "status", "steps", "last return",
+                                "updated", "note")
     if not any(run.setting for run in runs):  # a store without sweeps over other keys keeps its old table
         columns, rows = columns[:3] + columns[4:], [row[:3] + row[4:] for row in rows]
     print_table(f"runs in {store}", columns, rows)

@@ -20,11 +20,14 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from capcli.errors import UserError
 from capcli.names import SAFE_NAME, check_name  # noqa: F401 (re-exported: the store's naming rule)
 from capcli.store.atomic import atomic_write_json, atomic_write_text
+
+if TYPE_CHECKING:
+    from capcli.store.nfs_lock import LockKind
 
 STATUSES = ("running", "interrupted", "done", "failed", "corrupt", "missing")
 RECORDED_STATUSES = ("running", "interrupted", "done", "failed")
@@ -246,7 +249,7 @@ class RunDir:
             value = record.get(key)
             if key in record and (not isinstance(value, types) or (isinstance(value, bool) and bool not in types)):
                 problems.append(f"{key} is {value!r}, not {'/'.join(t.__name__ for t in types)}")
-            elif key in ("steps", "updates") and key in record and value < 0:
+            elif key in ("steps", "updates") and isinstance(value, int) and value < 0:
                 problems.append(f"{key} is negative ({value})")
         if problems:
             raise CorruptRunError(
@@ -312,7 +315,7 @@ class RunDir:
     def lease_path(self) -> Path:
         return self.path / ".lease"
 
-    def lock_kind(self) -> str:
+    def lock_kind(self) -> LockKind:
         """'flock' on a local disk, 'lease' on a network file system (``capcli.store.nfs_lock.lock_kind``)."""
         from capcli.store.nfs_lock import lock_kind
 

@@ -26,7 +26,7 @@ JSON_METADATA_KEYS = ("config", "teams", "world", "sizes", "env_seeds", "stochas
 INT_METADATA_KEYS = ("seed", "split_seed", "episodes_per_team", "num_episodes", "checkpoint_steps")
 IDENTITY_COLUMNS = ("experiment", "env", "arch", "seed", "split")
 
-EPISODE_SCHEMA = {
+EPISODE_SCHEMA: dict[str, Any] = {
     "title": "capcli.Episode",
     "description": "Summary of one evaluation episode; env metrics and per-step series vary by env.",
     "type": "object",

@@ -65,9 +65,10 @@ class _Reader:
                 raise EpisodeFileError(self.path, "it does not end with the MCAP magic bytes")
             self.file.seek(0)
             self.reader = make_reader(self.file, validate_crcs=True)
-            self.summary = self.reader.get_summary()
-            if self.summary is None:
+            summary = self.reader.get_summary()
+            if summary is None:
                 raise EpisodeFileError(self.path, "it has no summary section")
+            self.summary = summary
         except _read_errors() as err:
             self.file.close()
             raise EpisodeFileError(self.path, f"{type(err).__name__}: {err}") from None
@@ -84,9 +85,10 @@ class _Reader:
                     raise EpisodeMetadataError(self.path, str(err)) from None
         raise EpisodeFileError(self.path, f"it has no '{METADATA_NAME}' metadata record")
 
-    def messages(self, topic: str, **bounds: int) -> Iterator[bytes]:
+    def messages(self, topic: str, starting_at: int | None = None, ending_at: int | None = None) -> Iterator[bytes]:
         try:
-            for _, _, message in self.reader.iter_messages(topics=[topic], log_time_order=False, **bounds):
+            for _, _, message in self.reader.iter_messages(topics=[topic], log_time_order=False,
+                                                           starting_at=starting_at, ending_at=ending_at):
                 yield message.data
         except _read_errors() as err:
             raise EpisodeFileError(self.path, f"{type(err).__name__}: {err}") from None
@@ -348,12 +350,12 @@ def iter_steps(path: str | Path, episode: int) -> Iterator[dict[str, Any]]:
         numbers = [k for k in summaries if isinstance(k, int)]
         held = f"0..{max(numbers)}" if numbers else "none"
         raise UserError(f"{path}: no episode {episode} in this file (it holds episodes {held})")
-    bounds = {"starting_at": summary.get("log_time_start"), "ending_at": summary.get("log_time_end")}
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in bounds.values()):
+    start, end = summary.get("log_time_start"), summary.get("log_time_end")
+    if not (isinstance(start, int) and isinstance(end, int)) or isinstance(start, bool) or isinstance(end, bool):
         raise UserError(f"{path}: episode {episode}'s summary has no log_time_start/log_time_end (where its steps "
                         "are), not what capcli writes; re-run the evaluation with --force")
     with _Reader(path) as reader:
-        for data in reader.messages(STATE_TOPIC, **bounds):
+        for data in reader.messages(STATE_TOPIC, starting_at=start, ending_at=end):
             try:
                 step = json.loads(data)
                 if step["episode_index"] != episode:
@@ -372,4 +374,7 @@ def count_episodes(path: str | Path) -> int:
     """Episodes in a file, from its summary statistics (nothing is decompressed)."""
     with _Reader(path) as reader:
         ids = [c.id for c in reader.summary.channels.values() if c.topic == EPISODE_TOPIC]
-        return sum(reader.summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+        statistics = reader.summary.statistics
+        if statistics is None:  # capcli's writer always writes one
+            raise EpisodeFileError(reader.path, "its summary has no statistics record")
+        return sum(statistics.channel_message_counts.get(i, 0) for i in ids)

@@ -112,12 +112,13 @@ class EpisodeWriter:
                 log_time_start=start,
                 log_time_end=start + length * self.step_ns,
             )
-            if steps is not None and steps[i] is not None:
-                if steps[i].length != length:
+            episode_steps = steps[i] if steps is not None else None
+            if episode_steps is not None:
+                if episode_steps.length != length:
                     raise ValueError(
-                        f"episode {self.num_episodes}: summary says {length} steps, record has {steps[i].length}"
+                        f"episode {self.num_episodes}: summary says {length} steps, record has {episode_steps.length}"
                     )
-                self._write_states(record, steps[i], scene=bool(scenes[i]) if scenes is not None else False)
+                self._write_states(record, episode_steps, scene=bool(scenes[i]) if scenes is not None else False)
             records.append(record)
             self.num_episodes += 1
             self._clock = record["log_time_end"] + self.step_ns
