@@ -223,19 +223,19 @@ def ratios(rows: Sequence[PeerRow]) -> list[dict]:
         p, c = by.get(peer), by.get(mine)
         if p is None or c is None or p.status != "ok" or c.status != "ok":
             continue
-        both = p.reached and c.reached
-        at_wall = c.wall_to_target_s if c.reached else c.train_wall_s
-        at_steps = c.steps_to_target if c.reached else c.env_steps
+        # reached implies the target's step and wall time are set; a 0 (reached at once) gives no ratio
+        wall = (p.wall_to_target_s, c.wall_to_target_s) if p.reached and c.reached else (None, None)
+        steps = (p.steps_to_target, c.steps_to_target) if p.reached and c.reached else (None, None)
+        at_wall = c.wall_to_target_s if c.wall_to_target_s is not None else c.train_wall_s
+        at_steps = c.steps_to_target if c.steps_to_target is not None else c.env_steps
         out.append({
             "capcli": mine, "peer": peer, "target": c.target, "capcli_reached": c.reached, "peer_reached": p.reached,
             "peer_budget_s": p.budget_s or p.train_wall_s,
             "env_steps_per_s": round(c.env_steps_per_s / p.env_steps_per_s, 1) if p.env_steps_per_s else None,
-            "wall_to_target": (round(p.wall_to_target_s / c.wall_to_target_s, 1)
-                               if both and c.wall_to_target_s else None),
+            "wall_to_target": round(wall[0] / wall[1], 1) if wall[0] is not None and wall[1] else None,
             "wall_to_target_at_least": (round(p.train_wall_s / c.wall_to_target_s, 1)
-                                        if c.reached and not p.reached and c.wall_to_target_s else None),
-            "env_steps_to_target": (round(p.steps_to_target / c.steps_to_target, 2)
-                                    if both and c.steps_to_target else None),
+                                        if not p.reached and c.wall_to_target_s else None),
+            "env_steps_to_target": round(steps[0] / steps[1], 2) if steps[0] is not None and steps[1] else None,
             "equal_wall_s": at_wall, "capcli_return_at_equal_wall": _round(return_at(c, at_wall, "wall")),
             "peer_return_at_equal_wall": _round(return_at(p, at_wall, "wall")),
             "equal_env_steps": at_steps, "capcli_return_at_equal_steps": _round(return_at(c, at_steps)),
