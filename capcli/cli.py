@@ -167,6 +167,11 @@ def train(
         None, "--config-dir",
         help="Your own config folder: experiment/*.yaml (and env/, arch/, algo/ options) beside capcli's.",
     ),
+    objective: Optional[str] = typer.Option(
+        None, "--objective", metavar="train/METRIC",
+        help="What a search (hydra/sweeper=optuna, extra capcli[tune]) optimises: the training log's last value "
+             "of an episode metric (default train/return).",
+    ),
 ) -> None:
     """Train a sweep of env x architecture x seed into the result store (skips done runs, resumes partial ones)."""
     from capcli import stopping
@@ -180,7 +185,8 @@ def train(
                 from capcli.orchestration.config import user_config_override
 
                 overrides.append(user_config_override(config_dir))
-            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend)
+            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend,
+                                 objective=objective)
     except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
         message = str(err) if str(err) else "interrupted; run the same command again to resume"
         if isinstance(err, stopping.Terminated) and str(err) in ("stopped by SIGTERM", "interrupted"):

@@ -1,72 +1,44 @@
-"""``capcli train``: Hydra composes and launches the jobs; each job trains one run into the store.
+"""``capcli train``: the overrides become jobs, Hydra's launcher runs them, the outcomes become the sweep table.
 
-Hydra owns composition, sweeps and launchers (basic, joblib, submitit); ``train_job`` is the
-task it runs once per combination. A job never raises: it records its outcome in run.json
-and in a small ``result.json`` in its Hydra job folder, which the CLI gathers into the sweep
-table. Hydra's folders live under ``STORE/.hydra/`` so they stay out of the user's way.
+The overrides are parsed once and every job composed once (``orchestration.launch``), before any job runs: a
+bad override fails at once, with nothing trained. A grid's jobs are its combinations; a search's
+(``hydra/sweeper=optuna``) are asked of Optuna batch by batch (``orchestration.search``). Each job is
+``orchestration.run.train_job``, which trains one run into the store. Hydra's folders live under
+``STORE/.hydra/`` so they stay out of the user's way.
 """
 
 from __future__ import annotations
 
-import os
-import sys
-import tempfile
-import time
-import traceback
-from collections.abc import Callable, Sequence
-from dataclasses import asdict
-from pathlib import Path
-from typing import Any
+from collections.abc import Sequence
 
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from hydra.core.override_parser.types import Override
 
 from capcli import stopping
 from capcli.errors import UserError
-from capcli.orchestration.config import checked_train_config, compose, conf_dir, describe_config_error
-from capcli.orchestration.progress import TrainProgress
-from capcli.provenance import versions
-from capcli.schema import TrainConfig, incidental_paths
-from capcli.store.atomic import atomic_write_json
-from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
+from capcli.orchestration.launch import finish, hydra_dir_for, launch_jobs, open_folder, probe
+from capcli.orchestration.run import (  # noqa: F401 (re-exported: what tests and older code import from here)
+    _IN_PROCESS_RESULTS,
+    IDENTITY_KEYS,
+    TrainInterrupted,
+    _config_diff,
+    run_dir_for,
+    setting_of,
+    train_job,
+    train_run,
+)
 
-# Keys that may differ between two invocations of the same run without changing what it learns (the schema's
-# incidental marks, every generation): a resume ignores them.
-_INCIDENTAL = frozenset(incidental_paths())
-
-
-IDENTITY_KEYS = ("experiment", "env", "arch", "seed")
-"""Keys (and config groups) that already name a run's folder: a sweep over them needs no setting."""
 _NOT_SETTINGS = ("hydra", "store", "force", "extend", "sweep_keys")
 """Overrides that never make a setting: Hydra's own, where the store is, and the CLI's flags."""
 
 
-def setting_of(cfg: TrainConfig) -> dict[str, Any]:
-    """{dotted key: value} of the keys the sweep varies (``cfg.sweep_keys``); a config group stands for its
-    option's name (``algo`` -> ``algo.name``)."""
-    config = asdict(cfg)
-    setting = {}
-    for key in cfg.sweep_keys:
-        value: Any = config
-        for part in key.split("."):
-            value = value.get(part) if isinstance(value, dict) else None
-        setting[key] = value.get("name") if isinstance(value, dict) else value
-    return setting
-
-
-def run_dir_for(cfg: TrainConfig) -> RunDir:
-    return RunDir.of(cfg.store.root, cfg.experiment.name, cfg.env.name, cfg.arch.name, cfg.seed,
-                     setting_name(setting_of(cfg)))
-
-
-def swept_keys(overrides: Sequence[str]) -> list[str]:
+def swept_keys(overrides: Sequence[str] | Sequence[Override]) -> list[str]:
     """The keys that ``overrides`` sweep over (comma lists, ``range()``, ``choice()``...), other than those that
     already name a run (``IDENTITY_KEYS``) and the store's and Hydra's own."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from capcli.orchestration.launch import parse
 
+    parsed = [o for o in overrides if isinstance(o, Override)] or parse([str(o) for o in overrides])
     keys = []
-    for override in OverridesParser.create().parse_overrides(list(overrides)):
+    for override in parsed:
         key = override.key_or_group
         if (override.is_sweep_override() and key not in IDENTITY_KEYS
                 and key.split(".")[0].split("/")[0] not in _NOT_SETTINGS):
@@ -74,372 +46,11 @@ def swept_keys(overrides: Sequence[str]) -> list[str]:
     return sorted(set(keys))
 
 
-def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
-    diffs = []
-    for key in sorted(set(old) | set(new)):
-        if f"{prefix}{key}" in _INCIDENTAL:
-            continue
-        a, b = old.get(key), new.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            diffs += _config_diff(a, b, f"{prefix}{key}.")
-        elif a != b:
-            diffs.append(f"{prefix}{key}: {a!r} -> {b!r}")
-    return diffs
-
-
-_EXTENDABLE = ("algo.total_steps", "experiment.description")
-"""What ``--extend`` may change: the budget (and the note that describes it)."""
-
-
-def _extension_problem(diffs: list[str], old: dict[str, Any], new: dict[str, Any], record: dict[str, Any],
-                       run: RunDir) -> str:
-    """'' when the config change ``diffs`` is a budget extension that ``--extend`` asked for and that continues
-    exactly (the result equals a run trained to the new budget from the start), else the refusal."""
-    changed = [d.split(":", 1)[0] for d in diffs]
-    shown = "; ".join(diffs[:4])
-    steps = int(record.get("steps", 0) or 0)
-    new_total = int(new["algo"]["total_steps"])
-    only_budget = set(changed) <= set(_EXTENDABLE) and "algo.total_steps" in changed
-    if not new.get("extend"):
-        hint = (" or train it further from its checkpoint with --extend" if only_budget and new_total > steps
-                else "")
-        return (f"this run exists with a different config ({shown}); retrain it with --force{hint}, or use "
-                "another experiment name")
-    if not only_budget:
-        others = [c for c in changed if c not in _EXTENDABLE]
-        return (f"--extend continues a run to a larger algo.total_steps and changes nothing else, but this run's "
-                f"config also differs in {', '.join(others) or 'nothing but its description'} ({shown}); "
-                "retrain it with --force or use another experiment name")
-    if new_total <= steps:
-        return (f"--extend needs algo.total_steps above the {steps:,} env steps this run already has "
-                f"(got {new_total:,})")
-    if old["algo"].get("anneal_lr") or new["algo"].get("anneal_lr"):
-        return ("cannot extend: algo.anneal_lr=true ties the learning rate to algo.total_steps, so a longer run "
-                "would not be the run trained to that budget from the start; retrain it with --force")
-    if not run.latest_checkpoint.exists():
-        return f"cannot extend: {run.latest_checkpoint} is missing, so there is nothing to continue from"
-    return ""
-
-
-def _clear_run(run: RunDir) -> None:
-    """Remove what a retrain replaces, all or nothing; ``UserError`` naming what could not be removed (the run is
-    then not trained: old weights or episodes must never survive under a new config).
-
-    Each part is first renamed into ``.cleared-<pid>/`` in the run folder (one rename each, undone if a later
-    one fails, so a run is never left half-cleared with its old checkpoints resumable), then deleted."""
-    import shutil
-
-    run.check_no_links()  # never delete through a link (checked again here: the caller holds the lock now)
-    trash = run.path / f".cleared-{os.getpid()}"
-    parts = [p for p in (run.checkpoints_dir, run.train_dir, run.eval_dir, run.config_path, run.run_json_path)
-             if p.exists() or p.is_symlink()]
-    moved: list[Path] = []
-    try:
-        trash.mkdir(exist_ok=True)
-        for part in parts:
-            os.rename(part, trash / part.name)
-            moved.append(part)
-    except OSError as err:
-        for part in reversed(moved):  # put back what was moved: the run stays as it was
-            try:
-                os.rename(trash / part.name, part)
-            except OSError:
-                pass
-        try:
-            trash.rmdir()
-        except OSError:
-            pass
-        raise UserError(f"--force could not clear run {run.name}: cannot remove {err.filename or run.path} "
-                        f"({err.strerror or err}); nothing was changed and nothing was trained (fix the permissions "
-                        "or remove it by hand, then run again)") from None
-    problems: list[str] = []
-    for old in [trash, *run.path.glob(".cleared-*")]:
-        if old.is_dir() and not old.is_symlink():
-            shutil.rmtree(old, onerror=lambda fn, path, info: problems.append(
-                f"{path} ({getattr(info[1], 'strerror', None) or info[1]})"))
-    if problems:
-        raise UserError(f"--force cleared run {run.name} but could not delete {'; '.join(problems[:5])}"
-                        + (f" and {len(problems) - 5} more" if len(problems) > 5 else "")
-                        + "; nothing was trained (remove these by hand, then run again)")
-
-
-class TrainInterrupted(KeyboardInterrupt):
-    """Ctrl-C (or a second SIGTERM) during training: the run is left resumable at its last checkpoint
-    (``steps``); ``exit_code`` 130 for Ctrl-C, ``stopping.EXIT_CODE`` for SIGTERM."""
-
-    def __init__(self, steps: int, exit_code: int = 130):
-        super().__init__(f"{stopping.how(exit_code - 128)} at step {steps}; run the same command again to resume")
-        self.steps = steps
-        self.exit_code = exit_code
-
-
-def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None,
-              should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
-    """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure.
-
-    ``should_stop`` (``stopping.requested``): asked at every update boundary; when it says yes the run
-    writes latest.pt there and is recorded ``interrupted`` with its steps (outcome status ``interrupted``,
-    ``error`` saying how and where)."""
-    run = run_dir_for(cfg)
-    outcome: dict[str, Any] = {"run": run.name, "path": str(run.path), "status": "failed", "steps": 0,
-                               "return": float("nan"), "wall_s": 0.0, "error": ""}
-    started = time.time()
-    if problem := run.link_problem():  # before the lock: even .lock must not be written through a link
-        outcome["error"] = problem
-        return outcome
-    try:
-        with run.lock():
-            try:
-                record = run.read_run_json()
-            except CorruptRunError as err:
-                if not cfg.force:
-                    outcome["error"] = str(err)
-                    return outcome
-                record = {}
-            new_config = asdict(cfg)
-            try:
-                if cfg.force:
-                    _clear_run(run)
-                    record = {}
-                if (record and record.get("status") != "done" and not run.latest_checkpoint.exists()
-                        and run.config_path.exists() and _config_diff(run.config(), new_config)):
-                    _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
-                    record = {}
-                old_config = run.config() if record and run.config_path.exists() else None
-            except UserError as err:  # a link, what --force could not clear, a config.yaml that cannot be used
-                outcome["error"] = str(err)
-                return outcome
-            extended_from = None
-            checked_config = new_config  # what the checkpoint to resume from must have been made with
-            if old_config is not None:
-                diffs = _config_diff(old_config, new_config)
-                problem = _extension_problem(diffs, old_config, new_config, record, run) if diffs else ""
-                if problem:
-                    outcome["error"] = problem
-                    return outcome
-                if diffs:
-                    extended_from, checked_config = int(record.get("steps", 0)), old_config
-            if record.get("status") == "done" and (problem := run.checkpoint_problem()):
-                outcome["error"] = problem
-                return outcome
-            if record.get("status") == "done" and extended_from is None:
-                outcome.update(status="skipped", steps=record.get("steps", 0),
-                               error="already done", **{"return": record.get("return", float("nan"))})
-                return outcome
-            resumed = run.latest_checkpoint.exists()
-            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint, run, checked_config)):
-                run.write_status("failed", error=problem)
-                outcome["error"] = problem
-                return outcome
-            write_config(run.path, cfg)
-            extension = {} if extended_from is None else {"extended_from": extended_from}
-            if cfg.sweep_keys:
-                extension["setting"] = setting_of(cfg)
-            from capcli import registry
-
-            loaded = registry.provenance(cfg.env.name, cfg.arch.name)  # a plugin's module and version
-            run.write_status("running", drop=("traceback", "finished"), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                             pid=os.getpid(), resumed=resumed, error="", **extension, **versions(),
-                             **({"plugins": loaded} if loaded else {}))
-            try:
-                from capcli import ppo
-
-                result = ppo.train(cfg, run, on_progress=on_progress, should_stop=should_stop)
-            except KeyboardInterrupt as err:
-                steps = _checkpointed_steps(run)
-                run.write_status("interrupted", steps=steps, wall_s=time.time() - started)
-                raise TrainInterrupted(steps, getattr(err, "exit_code", 130)) from None
-            except Exception as err:  # the run's own failure: record it, let the sweep go on
-                tail = traceback.format_exc(limit=8)
-                message = f"{type(err).__name__}: {err}"
-                run.write_status("failed", error=message, traceback=tail, wall_s=time.time() - started)
-                outcome["error"] = message
-                return outcome
-            wall = time.time() - started
-            if result.stopped:
-                steps = result.steps if run.latest_checkpoint.exists() else 0
-                note = (f"{stopping.how()} at step {steps:,} (checkpoint written)" if steps else
-                        f"{stopping.how()} before its first update (no checkpoint)")
-                run.write_status("interrupted", steps=steps, updates=result.updates if steps else 0, wall_s=wall,
-                                 error=note)
-                outcome.update(status="interrupted", steps=steps, wall_s=wall, error=note)
-                return outcome
-            run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
-                             finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **{"return": result.ep_return_mean})
-            outcome.update(status="done", steps=result.steps, wall_s=wall, **{"return": result.ep_return_mean})
-            return outcome
-    except RunLockedError as err:
-        outcome.update(status="locked", error=str(err))
-        return outcome
-    except OSError as err:
-        outcome["error"] = f"cannot write the run folder {run.path}: {err.strerror or err}"
-        return outcome
-
-
-def _checkpointed_steps(run: RunDir) -> int:
-    try:
-        steps = run.read_run_json().get("steps", 0)
-    except UserError:
-        return 0
-    return steps if run.latest_checkpoint.exists() else 0
-
-
-def _unreadable_checkpoint(path: Path, run: RunDir, config: dict[str, Any]) -> str:
-    """'' if ``path`` matches its checksum, loads as a state dict and is this run's (its identity names the run
-    folder and ``config``), else why not (the run is failed, never silently retrained or resumed from another
-    run's weights)."""
-    import io
-
-    import torch
-
-    from capcli.store.checksum import CorruptCheckpointError, read_verified
-    from capcli.store.identity import checkpoint_identity, checkpoint_mismatch, folder_identity
-
-    try:
-        data, _ = read_verified(path)
-    except CorruptCheckpointError as err:
-        return str(err)
-    try:
-        ckpt = torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
-        identity = checkpoint_identity(ckpt)
-    except Exception as err:
-        return (f"checkpoint {path} cannot be read ({type(err).__name__}: {str(err)[:120]}); delete it to "
-                "restart the run from scratch, or retrain with --force")
-    return checkpoint_mismatch(path, identity, folder_identity(run, config)) or ""
-
-
-def _launcher_target() -> str:
-    try:
-        return str(HydraConfig.get().launcher._target_)
-    except Exception:
-        return ""
-
-
-def _launcher_is_in_process() -> bool:
-    return "BasicLauncher" in _launcher_target()
-
-
-@hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
-def train_job(cfg: DictConfig) -> dict[str, Any]:
-    """Hydra's task: one combination of the sweep. Never raises for a run's own failure or a full disk.
-
-    SIGTERM (to this process, or to the sweep's parent, which writes the sweep's stop file) stops the run at
-    its next update boundary with a checkpoint (``stopping``); a job that starts after it trains nothing. A
-    joblib worker also stops when the ``capcli train`` that started it is gone."""
-    result_path = Path(HydraConfig.get().runtime.output_dir) / "result.json"
-    stop_file = Path(str(HydraConfig.get().sweep.dir)) / stopping.STOP_FILE
-    in_worker = "JoblibLauncher" in _launcher_target()
-    with stopping.deferred(watch=stop_file, parent=os.getppid() if in_worker else None, keep=in_worker):
-        return _train_job(cfg, result_path)
-
-
-def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
-    try:
-        _load_config_dir_plugins()  # a launcher's worker process has not seen them
-        train_cfg = checked_train_config(cfg)  # before any file or lock of the run exists
-    except UserError as err:
-        return _record_result(result_path, {"run": "?", "status": "failed", "steps": 0, "return": float("nan"),
-                                            "wall_s": 0.0, "error": str(err)})
-    run = run_dir_for(train_cfg)
-    if stopping.requested():
-        return _record_result(result_path, {"run": run.name, "path": str(run.path), "status": "not started",
-                                            "steps": 0, "return": float("nan"), "wall_s": 0.0,
-                                            "error": f"{stopping.how()} before it started"})
-    if train_cfg.torch_threads > 0:
-        import torch
-
-        torch.set_num_threads(train_cfg.torch_threads)
-    progress = TrainProgress(run.name, rich=_launcher_is_in_process())
-    with progress:
-        outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested))
-    return _record_result(result_path, outcome)
-
-
-def _load_config_dir_plugins() -> None:
-    from capcli import registry
-
-    for entry in HydraConfig.get().searchpath:
-        if str(entry).startswith("file://"):
-            registry.load_config_dir(str(entry)[len("file://"):])
-
-
-_IN_PROCESS_RESULTS: list[dict[str, Any]] = []
-"""Outcomes of in-process jobs whose result.json could not be written (a full disk)."""
-
-
-def _record_result(path: Path, outcome: dict[str, Any]) -> dict[str, Any]:
-    try:
-        atomic_write_json(path, outcome)
-    except OSError as err:
-        print(f"error: cannot write {path} ({err.strerror or err}); the run's outcome is in the table below "
-              "when the job ran in this process", file=sys.stderr)
-        _IN_PROCESS_RESULTS.append(outcome)
-    return outcome
-
-
-def _is_sweep(overrides: Sequence[str]) -> bool:
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    parsed = OverridesParser.create().parse_overrides(list(overrides))
-    return any(o.is_sweep_override() for o in parsed)
-
-
-def _validate(overrides: Sequence[str]) -> list[TrainConfig]:
-    """Compose every job of the sweep before launching any, so a bad override fails at once."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
-    try:
-        parsed = OverridesParser.create().parse_overrides(list(overrides))
-    except HydraException as err:
-        raise UserError(describe_config_error(err)) from None
-    grid: list[list[str]] = [[]]
-    for override in parsed:
-        key = override.get_key_element()
-        values = (
-            list(override.sweep_string_iterator())
-            if override.is_sweep_override()
-            else [override.get_value_element_as_str()]
-        )
-        grid = [job + [f"{key}={v}"] for job in grid for v in values]
-    return [compose(job) for job in grid]
-
-
-def _probe(jobs: Sequence[TrainConfig]) -> None:
-    """Build every (env, arch) of the sweep once and check its shapes (``policies.probe``), so a broken plugin
-    fails here, before a run folder exists."""
-    from capcli.policies.probe import probe
-
-    seen = set()
-    for job in jobs:
-        key = (repr(job.env), repr(job.arch))
-        if key not in seen:
-            seen.add(key)
-            probe(job.env, job.arch)
-
-
-def _check_store(root: str) -> None:
-    path = Path(root)
-    if path.exists() and not path.is_dir():
-        raise UserError(f"store.root={root} is a file; point store.root at a folder (default: runs)")
-    if (path / ".hydra").is_symlink():
-        raise UserError(f"{path / '.hydra'} is a symbolic link (to {os.readlink(path / '.hydra')}): capcli writes "
-                        f"only inside the store {root}; replace it with a real folder (or remove it)")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise UserError(
-            f"store.root={root} is not writable ({err.strerror or err}); choose another with store.root=PATH"
-        ) from None
-
-
 def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None,
-                  extend: bool = False) -> int:
-    """What ``capcli train`` does; returns the exit code."""
-    from capcli.orchestration.progress import print_sweep_table
+                  extend: bool = False, objective: str | None = None) -> int:
+    """What ``capcli train`` does; returns the exit code. ``objective``: what a search (``hydra/sweeper=optuna``)
+    optimises (``orchestration.search``)."""
+    from capcli.orchestration import launch
 
     overrides = list(overrides)
     if force and extend:
@@ -450,88 +61,33 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     from capcli.orchestration.config import register_plugin_options
 
     register_plugin_options(overrides)  # a bad plugin is one line here; Hydra then finds a plugin's options
+    parsed = launch.parse(overrides)
     if cfg_only:
-        # the job's own config resolves alone (e.g. experiment=paper's per-env budget); Hydra's
-        # node refers to keys outside itself, so it is shown as written
-        argv = overrides + ["--cfg", cfg_only] + (["--resolve"] if cfg_only == "job" else [])
-        return _call_hydra(argv)
+        with launch.session(overrides, train_job, compose_master=False) as hydra:
+            # the job's own config resolves alone (e.g. experiment=paper's per-env budget); Hydra's
+            # node refers to keys outside itself, so it is shown as written
+            hydra.show(overrides, cfg_only)
+        return 0
     from capcli.launchers.checks import check_launcher
+    from capcli.orchestration import search
 
+    search.check_requested(parsed, objective)  # the extra missing, --objective without a search: one message
     check_launcher(overrides)  # Slurm or Ray asked for but not installed or not reachable: one message
-    jobs = _validate(overrides)
-    _probe(jobs)
-    multirun = multirun or _is_sweep(overrides)
-    if keys := swept_keys(overrides):  # each setting of these trains into its own folder
-        overrides = overrides + [f"sweep_keys=[{','.join(keys)}]"]
-        jobs = _validate(overrides)
-    _check_store(jobs[0].store.root)
-    hydra_root = Path(jobs[0].store.root) / ".hydra"
-    hydra_root.mkdir(parents=True, exist_ok=True)
-    hydra_dir = Path(tempfile.mkdtemp(prefix=time.strftime("%Y-%m-%d_%H-%M-%S_"), dir=hydra_root))
-    argv = overrides + [f"hydra.run.dir={hydra_dir}", f"hydra.sweep.dir={hydra_dir}"]
-    if force:
-        argv.append("force=true")
-    if extend:
-        argv.append("extend=true")
-    if multirun:
-        argv.insert(0, "--multirun")
-    _IN_PROCESS_RESULTS.clear()
-    # SIGTERM from here on: the jobs stop at their next update boundary with a checkpoint (the stop file
-    # reaches those in other processes), and this process waits for them instead of dying under them.
-    with stopping.deferred(write=hydra_dir / stopping.STOP_FILE):
-        code = _call_hydra(argv)
-    outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))] + _IN_PROCESS_RESULTS
-    missing = len(jobs) - len(outcomes)
-    if any(o.get("status") in ("interrupted", "not started") for o in outcomes) or (
-            stopping.received() and (missing or not outcomes)):
-        raise stopping.Terminated(_stopped_line(outcomes, missing), stopping.exit_code())
-    if code and not outcomes:
-        raise UserError("Hydra could not launch the jobs (its message is above); no run was started")
-    print_sweep_table(outcomes, missing=missing)
-    failed = [o for o in outcomes if o.get("status") in ("failed", "locked")]
-    return 1 if failed or missing or code else 0
-
-
-def _stopped_line(outcomes: list[dict[str, Any]], missing: int) -> str:
-    """The one line ``capcli train`` ends with after SIGTERM or Ctrl-C: what each run was left at."""
-    def at(o: dict[str, Any]) -> str:
-        steps = int(o.get("steps") or 0)
-        return f"{o.get('run')} at step {steps:,}" if steps else f"{o.get('run')} before its first checkpoint"
-
-    interrupted = [at(o) for o in outcomes if o.get("status") == "interrupted"]
-    how = stopping.how() if stopping.received() else "stopped by SIGTERM"  # a job got it, not this process
-    if len(interrupted) == 1 and len(outcomes) == 1 and not missing and how == "interrupted":
-        return f"interrupted at step {int(outcomes[0].get('steps') or 0)}; run the same command again to resume"
-    parts = []
-    if len(interrupted) == 1 and len(outcomes) == 1:
-        parts.append(f"{interrupted[0]} (status interrupted)")
-    elif interrupted:
-        shown = ", ".join(interrupted[:4]) + (f" and {len(interrupted) - 4} more" if len(interrupted) > 4 else "")
-        parts.append(f"{len(interrupted)} run(s) left interrupted ({shown})")
-    for status in ("not started", "done", "skipped", "failed", "locked"):
-        if count := sum(o.get("status") == status for o in outcomes):
-            parts.append(f"{count} {status}")
-    if missing:
-        parts.append(f"{missing} without a result")
-    return f"{how}: {'; '.join(parts) or 'no run started'}; run the same command again to resume"
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    import json
-
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {"run": str(path.parent), "status": "failed", "error": "unreadable result.json"}
-
-
-def _call_hydra(argv: list[str]) -> int:
-    saved = sys.argv
-    sys.argv = ["capcli train", *argv]
-    try:
-        train_job()
-    except SystemExit as exit_:
-        return int(exit_.code or 0)
-    finally:
-        sys.argv = saved
-    return 0
+    task = [o for o in parsed if not o.is_hydra_override()]
+    flags = (["force=true"] if force else []) + (["extend=true"] if extend else [])
+    with launch.session(overrides, train_job) as hydra:
+        hydra_dir = hydra_dir_for(str(hydra.master.store.root))
+        hydra.place(hydra_dir)
+        if search.is_search(hydra):
+            return search.search_command(hydra, task, flags, objective, hydra_dir)
+        if keys := swept_keys(task):  # each setting of these trains into its own folder
+            flags.append(f"sweep_keys=[{','.join(keys)}]")
+        jobs = [job + flags for job in launch.grid(task)]
+        probe([hydra.compose(job) for job in jobs])  # every job composed (and checked) before any runs
+        open_folder(hydra_dir)
+        _IN_PROCESS_RESULTS.clear()
+        # SIGTERM from here on: the jobs stop at their next update boundary with a checkpoint (the stop file
+        # reaches those in other processes), and this process waits for them instead of dying under them.
+        with stopping.deferred(write=hydra_dir / stopping.STOP_FILE):
+            code = launch_jobs(hydra, jobs, multirun=multirun or any(o.is_sweep_override() for o in task))
+    return finish(hydra_dir, len(jobs), code)

@@ -240,6 +240,11 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
     tables.write_parquet(table, out / "comparisons.parquet")
     atomic_write_text(out / "comparisons.csv", table.to_csv(index=False))
     stuck = one_material_runs(episodes)
+    from capcli.report.search import read_searches, render_search
+
+    found, unreadable = read_searches(data.store, data.experiment)
+    data.warnings.extend(unreadable)
+    searched = [line for search in found for line in render_search(search, out)]
 
     def rel(p: Path) -> str:
         return str(p.relative_to(out)) if p.is_relative_to(out) else str(p)
@@ -254,6 +259,7 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
         "Everything but the compared keys is the same in every run (the report refuses otherwise). The paper's "
         "claims are not judged here: run `capcli report` without `--compare` on an experiment of one setup.", "",
         "## The groups", "", render_groups(groups, data.status), "",
+        *searched,
         "## Which setting is better", "",
         f"For every pair of settings, per env, split and metric: the mean over seeds of each (seed score = mean "
         f"over a seed's episodes, averaged over team sizes), the probability that a seed of A scores better than "
