@@ -29,9 +29,12 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks (throughput on this machine).", no_args_is_help=True)
 store_app = typer.Typer(help="Maintenance of the result store.", no_args_is_help=True)
+export_app = typer.Typer(help="The store's runs in other tools (the store stays the source of truth).",
+                         no_args_is_help=True)
 report_app = typer.Typer(invoke_without_command=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(store_app, name="store")
+app.add_typer(export_app, name="export")
 app.add_typer(report_app, name="report")
 
 
@@ -339,6 +342,30 @@ def store_repair(
 
     report = repair(file, out)
     typer.echo(report)
+
+
+@export_app.command("mlflow")
+@user_errors
+def export_mlflow(
+    store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
+    experiment: Optional[str] = typer.Option(None, "--experiment", help="Only this experiment (default: all)."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri",
+        help="Any MLflow tracking URI (default: sqlite under each experiment's folder, STORE/<experiment>/mlflow/)."),
+) -> None:
+    """Each run as an MLflow run (params: the config; metrics: the training log and the evaluation summaries),
+    one MLflow experiment per capcli experiment; re-runnable: unchanged runs are left alone (extra capcli[mlflow])."""
+    from collections import Counter
+
+    from capcli.report.mlflow_export import default_uri, export_store
+
+    done = export_store(store, experiment, tracking_uri)
+    for item in done:
+        if item.action == "skipped":
+            typer.echo(f"skipped {item.run}: {item.note}", err=True)
+    counts = Counter(item.action for item in done)
+    where = tracking_uri or ", ".join(sorted({default_uri(store, d.run.split('/')[0]) for d in done}))
+    typer.echo(f"mlflow: {', '.join(f'{n} {a}' for a, n in sorted(counts.items()))} ({where})")
 
 
 # --- report ------------------------------------------------------------------------------
