@@ -130,6 +130,7 @@ def _train_epilog() -> str:
         f"[b]Config groups[/b] (capcli's conf/; add your own options with --config-dir DIR):\n{groups}"
         f"\n\n[b]Most used keys[/b] (defaults): {keys}, store.root=runs (or --store)."
         "\n\nLaunchers: hydra/launcher=joblib hydra.launcher.n_jobs=2, submitit_local, submitit_slurm."
+        " Search: hydra/sweeper=optuna KEY=interval(LOW,HIGH) hydra.sweeper.n_trials=N (the tune extra; --objective)."
         " Every key and its type: capcli/schema.py; the composed result: --cfg job."
     )
 
