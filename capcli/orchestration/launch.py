@@ -45,13 +45,18 @@ CONFIG_NAME = "config"
 class ComposedOnce(ConfigLoaderImpl):
     """Hydra's config loader, except that a job capcli has composed already is handed over as composed.
 
-    Every launcher (basic, joblib, submitit, capcli's Ray) asks ``load_sweep_config(master, overrides)`` for each
-    job, in this process or, for joblib, in the worker it pickles this loader to; each composed config is given
-    once (``pop``), and a job capcli did not compose is composed here as Hydra would."""
+    Every launcher asks ``load_sweep_config(master, overrides)`` for each job: the basic launcher and capcli's Ray
+    launcher in this process, which gets each config as capcli composed it (``pop``: given once). Joblib and
+    submitit ask in the worker they pickle this loader to, and the pickle leaves the configs out
+    (``__getstate__``): every task would otherwise carry every job's config, O(jobs²) for a large sweep, so such
+    a worker composes its own job from the same overrides, as Hydra always does there."""
 
     def __init__(self, config_search_path: Any) -> None:
         super().__init__(config_search_path=config_search_path)
         self.composed: dict[tuple[str, ...], DictConfig] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "composed": {}}
 
     def load_sweep_config(self, master_config: DictConfig, sweep_overrides: list[str]) -> DictConfig:
         cfg = self.composed.pop(tuple(sweep_overrides), None)

@@ -251,11 +251,11 @@ def search_command(hydra: Any, task: Sequence[Override], flags: Sequence[str], o
             if not jobs:
                 continue
             launch_jobs(hydra, [job for _, job, _ in jobs], first_index=launched)
-            held = [_tell(study, trial.number, cfg, objective, hydra_dir / f"job_{index}" / "result.json")
+            paused = [_tell(study, trial.number, cfg, objective, hydra_dir / f"job_{index}" / "result.json")
                     for index, (trial, _, cfg) in enumerate(jobs, start=launched)]
             launched += len(jobs)
             write_summary(study, folder, space, objective, storage)
-            if any(held):  # interrupted or locked: left RUNNING for the rerun, not retried in a loop here
+            if any(paused):  # interrupted or locked: left RUNNING for the rerun, not retried in a loop here
                 break
     write_summary(study, folder, space, objective, storage)
     code = finish(hydra_dir, launched) if launched else 0
