@@ -37,6 +37,7 @@ def test_runs_appear_in_mlflow_with_the_stores_numbers_and_a_rerun_duplicates_no
     assert "2 created" in result.output
     client = mlflow.MlflowClient(tracking_uri=default_uri(store, "smoke"))
     experiment = client.get_experiment_by_name("smoke")  # one MLflow experiment per capcli experiment
+    assert experiment.artifact_location.startswith((store / "smoke" / "mlflow").resolve().as_uri())
     runs = active_runs(client, experiment.experiment_id)
     assert set(runs) == {r.name for r in find_runs(store)}
     for run in find_runs(store):

@@ -71,7 +71,10 @@ def export_store(store: Path, experiment: str | None = None, tracking_uri: str |
             (store / name / "mlflow").mkdir(parents=True, exist_ok=True)
         client = MlflowClient(tracking_uri=uri)
         found = client.get_experiment_by_name(name)
-        experiment_id = found.experiment_id if found is not None else client.create_experiment(name)
+        # beside the default tracking store, not in MLflow's default ./mlruns of whatever folder the export ran in
+        artifacts = None if tracking_uri else (store / name / "mlflow" / "artifacts").resolve().as_uri()
+        experiment_id = found.experiment_id if found is not None else client.create_experiment(
+            name, artifact_location=artifacts)
         existing = {r.data.tags.get(RUN_TAG): r for r in _all_runs(client, experiment_id)}
         for run in find_runs(store, experiment=name):
             done.append(export_run(client, experiment_id, run, existing.get(run.name)))
