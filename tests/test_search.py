@@ -10,11 +10,12 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
 from capcli.cli import app
-from capcli.store.runs import find_runs
+from capcli.store.runs import STEP_KEY, find_runs
 
 optuna = pytest.importorskip("optuna", reason="the search needs the tune extra: pip install 'capcli[tune]'")
 pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
@@ -115,8 +116,8 @@ def test_a_killed_search_resumes_to_completion_with_no_trial_trained_twice(tmp_p
     assert {n: m for n, m in ((r.name, r.final_checkpoint.stat().st_mtime_ns) for r in runs) if n in finished} \
         == finished
     assert killed.read_run_json()["resumed"] is True
-    steps = [int(float(line.split(",")[0])) for line in killed.progress_csv.read_text().splitlines()[1:]]
-    assert len(steps) == len(set(steps))  # one row per update: the resumed part is not logged twice
+    steps = list(pd.read_csv(killed.progress_csv)[STEP_KEY])
+    assert steps == sorted(set(steps)) and steps[-1] == 2048  # one row per update: nothing logged twice
     assert "4 of 4 trials complete" in result.stdout
     assert len(summary["trials"]) == 4
 
