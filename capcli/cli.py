@@ -30,9 +30,12 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks (throughput on this machine).", no_args_is_help=True)
 store_app = typer.Typer(help="Maintenance of the result store.", no_args_is_help=True)
+export_app = typer.Typer(help="The store's runs in other tools (the store stays the source of truth).",
+                         no_args_is_help=True)
 report_app = typer.Typer(invoke_without_command=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(store_app, name="store")
+app.add_typer(export_app, name="export")
 app.add_typer(report_app, name="report")
 
 
@@ -140,6 +143,7 @@ def _train_epilog() -> str:
         f"[b]Config groups[/b] (capcli's conf/; add your own options with --config-dir DIR):\n{groups}"
         f"\n\n[b]Most used keys[/b] (defaults): {keys}, store.root=runs (or --store)."
         "\n\nLaunchers: hydra/launcher=joblib hydra.launcher.n_jobs=2, submitit_local, submitit_slurm."
+        " Search: hydra/sweeper=optuna KEY=interval(LOW,HIGH) hydra.sweeper.n_trials=N (the tune extra; --objective)."
         " Every key and its type: capcli/schema.py; the composed result: --cfg job."
     )
 
@@ -180,6 +184,11 @@ def train(
         None, "--config-dir",
         help="Your own config folder: experiment/*.yaml (and env/, arch/, algo/ options) beside capcli's.",
     ),
+    objective: Optional[str] = typer.Option(
+        None, "--objective", metavar="train/METRIC",
+        help="What a search (hydra/sweeper=optuna, extra capcli[tune]) optimises: the training log's last value "
+             "of an episode metric (default train/return).",
+    ),
 ) -> None:
     """Train a sweep of env x architecture x seed into the result store (skips done runs, resumes partial ones)."""
     from capcli import stopping
@@ -193,7 +202,8 @@ def train(
                 from capcli.orchestration.config import user_config_override
 
                 overrides.append(user_config_override(config_dir))
-            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend)
+            code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend,
+                                 objective=objective)
     except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
         message = str(err) if str(err) else "interrupted; run the same command again to resume"
         if isinstance(err, stopping.Terminated) and str(err) in ("stopped by SIGTERM", "interrupted"):
@@ -371,6 +381,30 @@ def store_repair(
 
     report = repair(file, out)
     typer.echo(report)
+
+
+@export_app.command("mlflow")
+@user_errors
+def export_mlflow(
+    store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
+    experiment: Optional[str] = typer.Option(None, "--experiment", help="Only this experiment (default: all)."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri",
+        help="Any MLflow tracking URI (default: sqlite under each experiment's folder, STORE/<experiment>/mlflow/)."),
+) -> None:
+    """Each run as an MLflow run (params: the config; metrics: the training log and the evaluation summaries),
+    one MLflow experiment per capcli experiment; re-runnable: unchanged runs are left alone (extra capcli[mlflow])."""
+    from collections import Counter
+
+    from capcli.report.mlflow_export import default_uri, export_store
+
+    done = export_store(store, experiment, tracking_uri)
+    for item in done:
+        if item.action == "skipped":
+            typer.echo(f"skipped {item.run}: {item.note}", err=True)
+    counts = Counter(item.action for item in done)
+    where = tracking_uri or ", ".join(sorted({default_uri(store, d.run.split('/')[0]) for d in done}))
+    typer.echo(f"mlflow: {', '.join(f'{n} {a}' for a, n in sorted(counts.items()))} ({where})")
 
 
 # --- report ------------------------------------------------------------------------------
