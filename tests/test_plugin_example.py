@@ -94,3 +94,13 @@ def test_the_adapters_serve_a_plugin_env_with_a_plugin_archs_observation() -> No
     assert rollout.batch_size == (3, 5)
     assert rollout["agents", "observation"].shape[:3] == (3, 5, 4)
     assert rollout["agents", "observation"].shape[-1] == width
+
+
+def test_bench_train_times_the_plugin_arch_and_env_it_is_given() -> None:
+    import json as _json
+
+    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1"]
+    output = _ok("bench", "train", "--json", "--updates", "1", "env=hsn_speed,hsn", "arch=ca_attn", *tiny)
+    rows = [_json.loads(line) for line in output.splitlines() if line.startswith("{")]
+    assert {(r["env"], r["arch"]) for r in rows} == {("hsn_speed", "ca_attn"), ("hsn", "ca_attn")}
+    assert all(r["num_envs"] == 2 and r["end_to_end_sps"] > 0 for r in rows)

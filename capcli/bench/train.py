@@ -143,10 +143,21 @@ def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = (), 
     )
 
 
+def _named(group: str, overrides: Sequence[str]) -> list[str]:
+    """The options ``env=a,b`` (or ``arch=...``) names among the overrides: the rows are then those alone (a
+    plugin's arch or env included), instead of every built-in one under a label that is not what trained."""
+    for o in overrides:
+        key, eq, value = o.partition("=")
+        if eq and key == group:
+            return [v.strip() for v in value.split(",") if v.strip()]
+    return []
+
+
 def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = ()) -> list[TrainBenchRow]:
     """Print one row per (threads, env, arch): 1 torch thread, then all of torch's threads if more.
 
-    ``overrides``: Hydra overrides of the composed config (e.g. ``algo.num_envs=256``)."""
+    ``overrides``: Hydra overrides of the composed config (e.g. ``algo.num_envs=256``); ``env=`` and ``arch=``
+    (comma lists too) choose the rows."""
     if updates < 1:
         raise UserError(f"--updates must be >= 1, got {updates}")
     rows = []
@@ -154,8 +165,10 @@ def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = (
         print(f"{'env':4} {'arch':10} {'B x T':>8} {'thr':>3} {'e2e sps':>9} {'rollout':>8} {'update':>7} "
               f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
     threads = torch.get_num_threads()
-    for n_threads, env, arch in [(n, e, a) for n in sorted({1, threads}) for e in ("hsn", "hmt") for a in ARCHS]:
-        row = bench_one(env, arch, updates, overrides, threads=n_threads)  # the trainer applies torch_threads
+    envs, archs = _named("env", overrides) or ["hsn", "hmt"], _named("arch", overrides) or list(ARCHS)
+    rest = [o for o in overrides if o.split("=")[0] not in ("env", "arch")]
+    for n_threads, env, arch in [(n, e, a) for n in sorted({1, threads}) for e in envs for a in archs]:
+        row = bench_one(env, arch, updates, rest, threads=n_threads)  # the trainer applies torch_threads
         rows.append(row)
         if json_lines:
             print(json.dumps(asdict(row)), flush=True)
