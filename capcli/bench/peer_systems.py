@@ -143,6 +143,7 @@ def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: bool = False) 
     venv.venv.reset(seed=seed)
     set_random_seed(seed)
     venv = VecMonitor(venv)
+    settings: dict[str, Any]
     if tuned:
         settings = dict(SB3_TUNED, batch_size=SB3_TUNED["n_steps"] * copies * TEAM_SIZE // 4)
     else:

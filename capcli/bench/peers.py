@@ -148,7 +148,8 @@ def race(systems: Sequence[str] = SYSTEMS, seconds: float = 120.0, max_steps: in
         partner = done.get(PEER_OF.get(system, ""))
         if not stop or system.startswith("capcli-") or partner is None or partner.status != "ok":
             return seconds
-        return peer_budget * (partner.wall_to_target_s if partner.reached else partner.train_wall_s or seconds)
+        reached_at = partner.wall_to_target_s
+        return peer_budget * (reached_at if reached_at is not None else partner.train_wall_s or seconds)
 
     def run(system: str) -> PeerRow:
         reason = missing_extra(system)

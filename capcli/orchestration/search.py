@@ -177,11 +177,11 @@ def build_space(hydra: Any, task: Sequence[Override], flags: Sequence[str]) -> S
                             "KEY=interval(LOW,HIGH) overrides or hydra.sweeper.params.KEY=...")
     given = [*parse([f"{k}={v}" for k, v in (sweeper.get("params") or {}).items()]), *task]
     distributions: dict[str, Any] = {}
-    fixed = []
+    fixed: list[str] = []
     for override in given:
         key = override.key_or_group
         if not override.is_sweep_override():
-            fixed.append(override.input_line)
+            fixed.append(override.input_line or f"{key}={override.get_value_element_as_str()}")
             continue
         if not (key.split(".")[0] in ("algo", "arch", "env") and "." in key or key in SEARCHABLE_GROUPS):
             raise UserError(f"{override.input_line}: a search varies algo.*, arch.* or env.* keys (or arch=, algo=); "

@@ -30,12 +30,12 @@ def own_radius(setups: pd.DataFrame, of_run: dict[str, str]) -> dict[str, float 
 def radius_points(scores: pd.DataFrame, own: dict[str, float | None]) -> pd.DataFrame:
     """One row per env, base split, group, metric, evaluation radius (NaN: all pairs): mean and range over
     seeds. Empty when no episode file was evaluated at another radius."""
-    parsed = {name: parse_eval_name(name) for name in scores["split"].unique()}
-    if not any(p and p[1] for p in parsed.values()):
+    parsed = {name: parse_eval_name(name) or (name, {}) for name in scores["split"].unique()}
+    if not any(overrides for _, overrides in parsed.values()):
         return pd.DataFrame()
     frame = scores.assign(
-        base=scores["split"].map(lambda n: parsed[n][0] if parsed[n] else n),
-        radius=[(parsed[n][1]["env.comm_radius"] if parsed[n] and parsed[n][1] else own.get(a))
+        base=scores["split"].map(lambda n: parsed[n][0]),
+        radius=[(parsed[n][1]["env.comm_radius"] if parsed[n][1] else own.get(a))
                 for n, a in zip(scores["split"], scores["arch"])])
     frame["radius"] = pd.to_numeric(frame["radius"], errors="coerce")  # None (all pairs) -> NaN
     per_seed = (frame.groupby(["env", "base", "arch", "metric", "radius", "seed"], dropna=False, observed=True)
