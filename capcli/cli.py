@@ -430,6 +430,10 @@ def report(
         None, "--compare", metavar="KEY[,KEY...]",
         help="Put the runs' settings of these config keys side by side (e.g. algo.ent_coef,env.variant or arch) "
              "with probabilities of improvement, instead of judging the paper's claims."),
+    test_metrics: Optional[str] = typer.Option(
+        None, "--test-metrics", metavar="METRIC[,METRIC...]",
+        help="With --compare: test only these metrics (e.g. return), so Holm's correction runs over fewer "
+             "tests; tables and figures still show every metric."),
 ) -> None:
     """Tables, figures and a verdict on each of the paper's claims, from the finished runs in the store.
 
@@ -458,8 +462,11 @@ def report(
         try:
             from capcli.report.compare import parse_keys
 
+            if test_metrics is not None and compare is None:
+                raise UserError("--test-metrics chooses what --compare tests; give --compare KEY too")
             build_report(store=store, experiment=experiment, out=building, allow_unfinished=allow_unfinished,
-                         allow_partial=allow_partial, compare=parse_keys(compare) if compare is not None else ())
+                         allow_partial=allow_partial, compare=parse_keys(compare) if compare is not None else (),
+                         test_metrics=parse_keys(test_metrics) if test_metrics is not None else ())
         except Exception:
             if stopping.received():  # an interrupt that a library turned into its own error
                 raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None

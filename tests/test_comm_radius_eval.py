@@ -104,3 +104,19 @@ def test_a_bad_radius_is_one_message(store, bad):
     assert result.exit_code == 2
     assert f"--comm-radius {bad}" in result.output and "'full'" in result.output
     assert "Traceback" not in result.output
+
+
+def test_fewer_tested_metrics_make_a_smaller_holm_family(store, tmp_path):
+    out = tmp_path / "compare"
+    result = cli("report", "--store", str(store), "--compare", "env.comm_radius", "--test-metrics", "return",
+                 "--out", str(out))
+    assert result.exit_code == 0, result.output
+    tested = pd.read_csv(out / "comparisons.csv")
+    assert set(tested["metric"]) == {"return"} and len(tested) > 0
+    assert {"return", "overlap"} <= set(pd.read_csv(out / "summary.csv")["metric"])  # all still shown
+    assert f"over all {2 * len(tested)} tests" in (out / "REPORT.md").read_text()
+    result = cli("report", "--store", str(store), "--compare", "env.comm_radius", "--test-metrics", "quota_met",
+                 "--out", str(tmp_path / "bad"))
+    assert result.exit_code == 2 and "--test-metrics quota_met" in result.output and "return" in result.output
+    result = cli("report", "--store", str(store), "--test-metrics", "return", "--out", str(tmp_path / "bad"))
+    assert result.exit_code == 2 and "give --compare KEY too" in result.output

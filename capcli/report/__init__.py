@@ -20,11 +20,12 @@ __all__ = ["build_report"]
 
 
 def build_report(store: Path, experiment: str | None = None, out: Path | None = None,
-                 allow_unfinished: bool = False, allow_partial: bool = False, compare: Sequence[str] = ()) -> Path:
+                 allow_unfinished: bool = False, allow_partial: bool = False, compare: Sequence[str] = (),
+                 test_metrics: Sequence[str] = ()) -> Path:
     """Write the report of one experiment into ``out`` (default STORE/<experiment>/report); returns it.
     ``allow_unfinished``: pool runs that are not done; ``allow_partial``: pool repaired or short episode
     files; either way REPORT.md lists them at a glance. ``compare``: config keys whose settings are put side
-    by side (``report.compare``) instead of the paper's claims."""
+    by side (``report.compare``) instead of the paper's claims; ``test_metrics``: the metrics it tests (all)."""
     from capcli.report import claims, document, figures, load, setup, stats, tables
 
     start = time.perf_counter()
@@ -43,7 +44,7 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     if compare:
         from capcli.report.compare import write_report
 
-        write_report(data, compare, out, time.perf_counter() - start)
+        write_report(data, compare, out, time.perf_counter() - start, test_metrics)
         return out
     setups = setup.env_setups(data.setups, data.evals)
     scores = stats.seed_scores(data.episodes)

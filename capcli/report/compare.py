@@ -136,7 +136,18 @@ def group_styles(groups: Groups) -> Iterator[None]:
         spec.EXTRA_ORDER = saved[2]
 
 
-def comparisons(scores: pd.DataFrame, groups: Groups) -> pd.DataFrame:
+def tested_metrics(scores: pd.DataFrame, names: Sequence[str]) -> tuple[str, ...]:
+    """The metric columns ``--test-metrics`` names (all of the report's when none); ``UserError`` for one that
+    no run's episodes have, naming those they have."""
+    have = [m.column for m in spec.metrics() if m.column in set(scores["metric"])] if not scores.empty else []
+    unknown = [n for n in names if n not in have]
+    if unknown:
+        raise UserError(f"--test-metrics {','.join(unknown)}: no such metric in these episodes; they have "
+                        f"{', '.join(have) or 'none'}")
+    return tuple(names) or tuple(have)
+
+
+def comparisons(scores: pd.DataFrame, groups: Groups, metrics: Sequence[str] | None = None) -> pd.DataFrame:
     """Every pair of groups (of one architecture unless ``arch`` is compared) per env, split and metric:
     mean of each, P(A better than B) with its CI, the permutation p-values both ways and Holm's correction."""
     from capcli.report.stats import permutation_pvalues, probability_of_improvement
@@ -145,7 +156,7 @@ def comparisons(scores: pd.DataFrame, groups: Groups) -> pd.DataFrame:
     rows = []
     for (env, split, metric), part in scores.groupby(["env", "split", "metric"], sort=True):
         higher = {m.column: m.higher_is_better for m in env_metrics(env)}.get(metric)
-        if higher is None:
+        if higher is None or (metrics is not None and metric not in metrics):
             continue
         present = [g for g in groups.order if g in set(part["arch"])]
         families = [present] if by_arch else [[g for g in present if groups.arch[g] == a]
@@ -223,7 +234,8 @@ def render_groups(groups: Groups, status: dict[str, str]) -> str:
     return markdown_table(headers, rows)
 
 
-def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) -> None:
+def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float,
+                 test_metrics: Sequence[str] = ()) -> None:
     """Tables, figures and REPORT.md of a comparison (``build_report(compare=...)``)."""
     import time
 
@@ -250,7 +262,7 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
         points = radius_points(scores, own_radius(data.setups, groups.of_run))
         if not points.empty:
             figs += radius_figures(points, groups.order, out)
-    table = comparisons(scores, groups)
+    table = comparisons(scores, groups, tested_metrics(scores, test_metrics))
     tables.write_parquet(table, out / "comparisons.parquet")
     atomic_write_text(out / "comparisons.csv", table.to_csv(index=False))
     stuck = one_material_runs(episodes)
@@ -288,6 +300,8 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float) ->
         "smallest p at one team size is 0.05, so one size alone cannot pass Holm: compare over several sizes "
         "or with more seeds. Files: [comparisons.csv](comparisons.csv), "
         "[comparisons.parquet](comparisons.parquet).", "",
+        *([f"Tested metrics (`--test-metrics`): {', '.join(test_metrics)}; the tables and figures show every "
+           "metric.", ""] if test_metrics else []),
         render_comparisons(table), "",
     ]
     if stuck:
