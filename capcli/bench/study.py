@@ -31,26 +31,16 @@ class JobKind:
 
 
 def sweep_jobs(overrides: Sequence[str]) -> list:
-    """Every job of the sweep, composed (``TrainConfig``s), with the sweep's keys as ``capcli train`` sets them."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
-    from capcli.orchestration.config import compose, describe_config_error
+    """Every job of the sweep as (its overrides, its ``TrainConfig``), expanded and keyed as ``capcli train``
+    does (``orchestration.launch``'s parse and grid, ``sweep.swept_keys``)."""
+    from capcli.orchestration import launch
+    from capcli.orchestration.config import compose
     from capcli.orchestration.sweep import swept_keys
 
-    try:
-        parsed = OverridesParser.create().parse_overrides(list(overrides))
-    except HydraException as err:
-        raise UserError(describe_config_error(err)) from None
-    grid: list[list[str]] = [[]]
-    for override in parsed:
-        key = override.get_key_element()
-        values = (list(override.sweep_string_iterator()) if override.is_sweep_override()
-                  else [override.get_value_element_as_str()])
-        grid = [job + [f"{key}={v}"] for job in grid for v in values]
-    keys = swept_keys(overrides)
+    task = [o for o in launch.parse(overrides) if not o.is_hydra_override()]
+    keys = swept_keys(task)
     extra = [f"sweep_keys=[{','.join(keys)}]"] if keys else []
-    return [(job, compose(job + extra)) for job in grid]
+    return [(job, compose(job + extra)) for job in launch.grid(task)]
 
 
 def steps_left(cfg) -> int:
