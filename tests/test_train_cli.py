@@ -63,9 +63,13 @@ def test_sweep_creates_every_combination_and_rerun_skips(store):
         assert_complete(run)
     before = {r.name: r.final_checkpoint.stat().st_mtime_ns for r in runs}
     logs = {r.name: (r.progress_csv.stat().st_mtime_ns, r.progress_csv.read_bytes()) for r in runs}
+    earlier = set((store / ".hydra").iterdir())
     again = train(store, "env=hsn,hmt", "arch=ca_mlp,id_gnn")
     assert again.exit_code == 0, again.output
     assert again.output.count("│ skipped") == 4
+    # decided before the launcher: the re-run's Hydra folder holds no job (no job folder, no result.json)
+    (latest,) = set((store / ".hydra").iterdir()) - earlier
+    assert not list(latest.glob("**/result.json")) and not list(latest.glob("**/.hydra"))
     # no training happened: no checkpoint rewritten, no log row added
     assert {r.name: r.final_checkpoint.stat().st_mtime_ns for r in runs} == before
     assert {r.name: (r.progress_csv.stat().st_mtime_ns, r.progress_csv.read_bytes()) for r in runs} == logs

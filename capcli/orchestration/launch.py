@@ -220,12 +220,13 @@ def launch_jobs(hydra: Any, jobs: Sequence[Sequence[str]], multirun: bool = True
     return 0
 
 
-def finish(hydra_dir: Path, expected: int, code: int = 0) -> int:
-    """Gather the jobs' outcomes (their result.json) into the sweep table; returns the exit code. Raises
-    ``stopping.Terminated`` when a run was left interrupted or the sweep was stopped."""
+def finish(hydra_dir: Path, expected: int, code: int = 0, known: Sequence[dict[str, Any]] = ()) -> int:
+    """Gather the jobs' outcomes (their result.json, and ``known``: those decided without launching a job) into
+    the sweep table; returns the exit code. Raises ``stopping.Terminated`` when a run was left interrupted or the
+    sweep was stopped."""
     from capcli.orchestration.progress import print_sweep_table
 
-    outcomes = [_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))] + _IN_PROCESS_RESULTS
+    outcomes = [*known, *(_read_json(p) for p in sorted(hydra_dir.glob("**/result.json"))), *_IN_PROCESS_RESULTS]
     missing = expected - len(outcomes)
     if any(o.get("status") in ("interrupted", "not started") for o in outcomes) or (
             stopping.received() and (missing or not outcomes)):

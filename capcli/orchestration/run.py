@@ -159,6 +159,31 @@ class TrainInterrupted(KeyboardInterrupt):
         self.exit_code = exit_code
 
 
+def done_outcome(cfg: TrainConfig) -> dict[str, Any] | None:
+    """The ``skipped`` outcome of a run that is done with this very config and an intact final checkpoint, or
+    None when the job must run (to train, resume, extend, or fail with its own reason).
+
+    ``capcli train`` asks this of every job before it launches any, so a finished run costs a lock and a
+    checksum instead of a launcher job (Hydra's job folder, and with joblib a worker's torch import): a re-run
+    of a finished sweep takes well under a second per run. The same conditions are ``train_run``'s skip."""
+    if cfg.force:
+        return None
+    run = run_dir_for(cfg)
+    if run.link_problem():
+        return None
+    try:
+        with run.lock():
+            record = run.read_run_json()
+            if record.get("status") != "done" or not run.config_path.exists():
+                return None
+            if _config_diff(run.config(), asdict(cfg)) or run.checkpoint_problem():
+                return None
+    except (CorruptRunError, RunLockedError, UserError, OSError):
+        return None  # the job itself says what is wrong, as it always has
+    return {"run": run.name, "path": str(run.path), "status": "skipped", "steps": record.get("steps", 0),
+            "return": record.get("return", float("nan")), "wall_s": 0.0, "error": "already done"}
+
+
 def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None,
               should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure.

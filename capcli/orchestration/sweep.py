@@ -21,6 +21,7 @@ from capcli.orchestration.run import (  # noqa: F401 (re-exported: what tests an
     IDENTITY_KEYS,
     TrainInterrupted,
     _config_diff,
+    done_outcome,
     run_dir_for,
     setting_of,
     train_job,
@@ -83,11 +84,21 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         if keys := swept_keys(task):  # each setting of these trains into its own folder
             flags.append(f"sweep_keys=[{','.join(keys)}]")
         jobs = [job + flags for job in launch.grid(task)]
-        probe([hydra.compose(job) for job in jobs])  # every job composed (and checked) before any runs
+        composed = [hydra.compose(job) for job in jobs]  # every job composed (and checked) before any runs
+        multirun = multirun or any(o.is_sweep_override() for o in task)
+        done = [done_outcome(cfg) for cfg in composed]
+        to_run = [(job, cfg) for job, cfg, outcome in zip(jobs, composed, done) if outcome is None]
+        skipped = [outcome for outcome in done if outcome is not None]
+        probe([cfg for _, cfg in to_run])
         open_folder(hydra_dir)
         _IN_PROCESS_RESULTS.clear()
-        # SIGTERM from here on: the jobs stop at their next update boundary with a checkpoint (the stop file
-        # reaches those in other processes), and this process waits for them instead of dying under them.
-        with stopping.deferred(write=hydra_dir / stopping.STOP_FILE):
-            code = launch_jobs(hydra, jobs, multirun=multirun or any(o.is_sweep_override() for o in task))
-    return finish(hydra_dir, len(jobs), code)
+        for outcome in skipped:  # the line the job itself would have printed
+            print(f"[train] {outcome['run']}: skipped (already done)")
+        code = 0
+        if to_run:
+            # SIGTERM from here on: the jobs stop at their next update boundary with a checkpoint (the stop
+            # file reaches those in other processes), and this process waits for them instead of dying under
+            # them.
+            with stopping.deferred(write=hydra_dir / stopping.STOP_FILE):
+                code = launch_jobs(hydra, [job for job, _ in to_run], multirun=multirun)
+    return finish(hydra_dir, len(jobs), code, known=skipped)
