@@ -286,6 +286,25 @@ def bench_study(
     run_study_bench([o for o in overrides if o != "-m"], processes=processes, updates=updates, json_lines=json_lines)
 
 
+@bench_app.command("to-target")
+@user_errors
+def bench_to_target(
+    target: float = typer.Option(..., help="The score to reach, e.g. -70 (HSN return) or 0.6 (HMT quota_met)."),
+    metric: str = typer.Option("return", help="Training log episode metric: return, length, or an env's own."),
+    store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
+    experiment: Optional[list[str]] = typer.Option(None, "--experiment", help="Only these experiments "
+                                                   "(repeatable; default every one)."),
+    env: Optional[str] = typer.Option(None, help="Only this env."),
+    arch: Optional[str] = typer.Option(None, help="Only this architecture."),
+    window: int = typer.Option(10, help="Updates the metric is averaged over before it is compared."),
+    json_lines: bool = typer.Option(False, "--json", help="One JSON object per run."),
+) -> None:
+    """Env steps and training wall time each run of a store took to reach a training score (choose settings by)."""
+    from capcli.bench.target import to_target_command
+
+    to_target_command(store, metric, target, experiment or [], env, arch, window, json_lines)
+
+
 @bench_app.command("peers")
 @user_errors
 def bench_peers(

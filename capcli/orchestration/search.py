@@ -102,11 +102,9 @@ class Objective:
                             f"{self.metric!r}; it has {', '.join(known)} (e.g. --objective train/{known[0]})")
 
     def higher_is_better(self) -> bool:
-        from capcli.report.spec import METRIC_BY_COLUMN
+        from capcli.report.spec import train_metric_higher_is_better
 
-        name = "steps" if self.metric in ("length", "steps_to_quota") else self.metric
-        known = METRIC_BY_COLUMN.get(name)
-        return True if known is None else known.higher_is_better
+        return train_metric_higher_is_better(self.metric)
 
     def read(self, cfg: TrainConfig) -> float:
         """The trial's score from its run folder (``ValueError`` saying why there is none)."""

@@ -146,6 +146,13 @@ def metric(column: str) -> Metric:
     return METRIC_BY_COLUMN.get(column) or {m.column: m for m in metrics()}[column]
 
 
+def train_metric_higher_is_better(name: str) -> bool:
+    """Whether more is better for a training log's episode metric (``return``, ``length``, an env's own);
+    True for one no env declares."""
+    known = METRIC_BY_COLUMN.get("steps" if name in ("length", "steps_to_quota") else name)
+    return True if known is None else known.higher_is_better
+
+
 def env_metrics(env: str) -> tuple[Metric, ...]:
     """The common metrics and ``env``'s own (labelled with ``env``)."""
     spec = registry.envs(installed=False).get(env)
