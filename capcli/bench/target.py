@@ -83,7 +83,8 @@ def to_target_command(store: Path, metric: str, target: float, experiments: Sequ
     if not store.is_dir():
         raise UserError(f"--store {store} is not a folder; point it at a result store (capcli train's store.root)")
     higher = train_metric_higher_is_better(metric)
-    runs = [r for exp in (experiments or [None]) for r in find_runs(store, exp, env, arch)]
+    wanted: list[str | None] = list(experiments) or [None]
+    runs = [r for exp in wanted for r in find_runs(store, exp, env, arch)]
     rows = [row for r in runs if (row := time_to_target(r.path, metric, target, window, higher)) is not None]
     if not rows:
         where = f" of experiment {', '.join(experiments)}" if experiments else ""
