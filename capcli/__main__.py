@@ -1,3 +1,4 @@
 from capcli.cli import app
 
-app(prog_name="capcli")
+if __name__ == "__main__":  # a spawned worker (evaluate --jobs) imports this module too
+    app(prog_name="capcli")

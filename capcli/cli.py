@@ -341,7 +341,8 @@ def bench_peers(
                "again to finish")
 @user_errors
 def evaluate(
-    split: str = typer.Option(..., "--split", help="train, new-teams, new-robots or large-teams."),
+    split: str = typer.Option(..., "--split", help="train, new-teams, new-robots or large-teams; a comma list, "
+                              "or all (the four, in that order)."),
     store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
     experiment: Optional[str] = typer.Option(None, "--experiment", help="Only this experiment."),
     env: Optional[str] = typer.Option(None, "--env", help="Only this env (hsn, hmt)."),
@@ -359,16 +360,25 @@ def evaluate(
         None, "--comm-radius", help="Evaluate at this communication radius (m, or 'full') instead of each run's own, "
         "into eval/<split>@comm_radius=R.mcap; `report --compare` shows it beside the split."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:<index> or auto (CUDA where there is one)."),
+    jobs: int = typer.Option(1, "--jobs", min=1, help="Runs evaluated at a time, one process each (one per core)."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
     from capcli.evaluation import EvalOptions, evaluate_store
+    from capcli.study import SPLITS
 
-    options = EvalOptions(
-        split=split, store=store, experiment=experiment, env=env, arch=arch,
-        sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
-        stochastic=stochastic, scene=scene, steps=steps, force=force, comm_radius=comm_radius, device=device,
-    )
-    if evaluate_store(options) != 0:
+    splits = list(SPLITS) if split == "all" else [s.strip() for s in split.split(",") if s.strip()]
+    if len(splits) > 1 and sizes:
+        raise UserError("--sizes applies to one split (each split has its own sizes); give one --split with it")
+    failed = False
+    for one in splits:
+        options = EvalOptions(
+            split=one, store=store, experiment=experiment, env=env, arch=arch,
+            sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
+            stochastic=stochastic, scene=scene, steps=steps, force=force, comm_radius=comm_radius, device=device,
+            jobs=jobs,
+        )
+        failed |= evaluate_store(options) != 0
+    if failed:
         raise typer.Exit(1)
 
 

@@ -53,6 +53,8 @@ class EvalOptions:
     device: str = "cpu"
     threads: int = 1
     """Torch threads while evaluating: these small batched ops run fastest on one (see the note)."""
+    jobs: int = 1
+    """Runs evaluated at a time, each in a worker process of its own (``evaluation.parallel``)."""
     comm_radius: str | None = None
     """Evaluate at this communication radius instead of the run's own ("full": all pairs), into
     ``eval/<split>@comm_radius=R.mcap`` beside the split's own file: a policy trained on one graph, tested on
@@ -328,39 +330,47 @@ def evaluate_store(options: EvalOptions) -> int:
     ):
         raise UserError(f"no finished runs in {options.store} {filters}".rstrip() + "; finish them with `capcli train`")
 
-    teams_by_env: dict[str, dict[int, Any]] = {}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(options.threads if options.threads > 0 else threads)
-    try:
-        with _Bar(console, total=len(todo) * len(sizes)) as bar:
-            for run in todo:
-                if run.env not in teams_by_env:
-                    teams_by_env[run.env] = sample_teams(
-                        run.env, options.split, sizes, options.teams, options.split_seed
-                    )
+    # the same teams for every run of an env: sampled once, here, and handed to each run (and worker)
+    teams_by_env = {env: sample_teams(env, options.split, sizes, options.teams, options.split_seed)
+                    for env in sorted({run.env for run in todo})}
+    with _Bar(console, total=len(todo) * len(sizes)) as bar:
+        if options.jobs > 1 and len(todo) > 1:
+            from capcli.evaluation.parallel import evaluate_in_workers
 
-                def on_size(size: int, mean_return: float, run: Any = run) -> None:
-                    bar.advance(f"{run.name} size {size}: mean return {mean_return:.3f}")
+            outcomes += evaluate_in_workers(todo, options, sizes, teams_by_env, bar.advance)
+        else:
+            threads = torch.get_num_threads()
+            torch.set_num_threads(options.threads if options.threads > 0 else threads)
+            try:
+                for run in todo:
+                    def on_size(size: int, mean_return: float, run: Any = run) -> None:
+                        bar.advance(f"{run.name} size {size}: mean return {mean_return:.3f}")
 
-                try:
-                    outcome = _evaluate_locked(run, options, sizes, teams_by_env[run.env], on_size, say)
-                except UserError as err:
-                    say(f"FAILED {run.name}: {err}")
-                    outcome = Outcome(run.name, "failed", note=str(err))
-                except OSError as err:
-                    note = f"cannot write {err.filename or run.eval_dir}: {err.strerror or err}"
-                    say(f"FAILED {run.name}: {note}")
-                    outcome = Outcome(run.name, "failed", note=note)
-                except Exception as err:  # one broken run must not stop the others
-                    if stopping.received():  # an interrupt that a library turned into its own error
-                        raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None
-                    say(f"FAILED {run.name}: {type(err).__name__}: {err}")
-                    outcome = Outcome(run.name, "failed", note=f"{type(err).__name__}: {err}")
-                outcomes.append(outcome)
-    finally:
-        torch.set_num_threads(threads)
+                    outcomes.append(evaluate_one(run, options, sizes, teams_by_env[run.env], on_size, say))
+            finally:
+                torch.set_num_threads(threads)
     _print_table(options.file_split, outcomes, options.store)
     return 1 if any(o.status == "failed" for o in outcomes) else 0
+
+
+def evaluate_one(run: Any, options: EvalOptions, sizes: list[int], teams: dict[int, Any],
+                 on_size: Callable[[int, float], None], say: Callable[[str], None]) -> Outcome:
+    """One run's evaluation, its failure an ``Outcome`` (one broken run must not stop the others); an
+    interrupt goes on up."""
+    try:
+        return _evaluate_locked(run, options, sizes, teams, on_size, say)
+    except UserError as err:
+        say(f"FAILED {run.name}: {err}")
+        return Outcome(run.name, "failed", note=str(err))
+    except OSError as err:
+        note = f"cannot write {err.filename or run.eval_dir}: {err.strerror or err}"
+        say(f"FAILED {run.name}: {note}")
+        return Outcome(run.name, "failed", note=note)
+    except Exception as err:
+        if stopping.received():  # an interrupt that a library turned into its own error
+            raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None
+        say(f"FAILED {run.name}: {type(err).__name__}: {err}")
+        return Outcome(run.name, "failed", note=f"{type(err).__name__}: {err}")
 
 
 def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: dict[int, Any],
