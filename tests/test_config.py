@@ -19,12 +19,14 @@ def test_every_group_has_options():
         "env": ["hmt", "hsn"],
         "arch": ["ca_cc_gnn", "ca_gnn", "ca_mlp", "id_gnn", "id_mlp"],
         "algo": ["mappo", "mappo_paper"],
-        "experiment": ["converged_hmt", "converged_hsn", "default", "paper", "quick", "reference", "smoke"],
+        "experiment": ["converged_hmt", "converged_hsn", "default", "hour_hmt", "hour_hsn", "paper", "quick", "reference",
+                       "smoke"],
     }
 
 
-@pytest.mark.parametrize("preset, env", [("converged_hmt", "hmt"), ("converged_hsn", "hsn")])
-def test_pinned_presets_pin_every_setting(preset, env):
+@pytest.mark.parametrize("preset, env, name", [("converged_hmt", "hmt", "converged"), ("converged_hsn", "hsn", "converged"),
+                                               ("hour_hmt", "hmt", "hour"), ("hour_hsn", "hsn", "hour")])
+def test_pinned_presets_pin_every_setting(preset, env, name):
     """A pinned preset names every env, arch (but its name) and algo field, so a later change of
     a schema default cannot change what it trains; it records the revision it was trained at."""
     values = yaml.safe_load((conf_dir() / "experiment" / f"{preset}.yaml").read_text())
@@ -32,7 +34,7 @@ def test_pinned_presets_pin_every_setting(preset, env):
         fields = {f.name for f in dataclasses.fields(cls)} - {"name"} | ({"name"} if group == "algo" else set())
         left = sorted(fields - set(values[group]))
         assert not left, f"{preset} leaves {group}.{left} to defaults"
-    assert values["experiment"]["revision"] and values["experiment"]["name"] == "converged"
+    assert values["experiment"]["revision"] and values["experiment"]["name"] == name
     cfg = compose([f"experiment={preset}", "arch=ca_mlp"])
     assert cfg.env.name == env and cfg.algo.total_steps == values["algo"]["total_steps"]
     assert dataclasses.asdict(cfg.algo) == {**dataclasses.asdict(cfg.algo), **values["algo"]}

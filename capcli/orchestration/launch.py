@@ -177,6 +177,8 @@ def session(overrides: Sequence[str], task_function: Any, compose_master: bool =
 def probe(jobs: Sequence[TrainConfig]) -> None:
     """Build every (env, arch) of the sweep once and check its shapes (``policies.probe``), so a broken plugin
     fails here, before a run folder exists."""
+    if not jobs:
+        return  # nothing to train (a re-run of a finished sweep): not even torch is imported
     from capcli.policies.probe import probe
 
     seen = set()
