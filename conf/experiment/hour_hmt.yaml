@@ -15,7 +15,7 @@ env:
   team_size: 4
   comm_radius: null
   safety: true
-  paper_total_steps: 30000000
+  paper_total_steps: 40000000
 arch:
   hidden: 64
   aggregation: paper
