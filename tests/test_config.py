@@ -19,12 +19,13 @@ def test_every_group_has_options():
         "env": ["hmt", "hsn"],
         "arch": ["ca_cc_gnn", "ca_gnn", "ca_mlp", "id_gnn", "id_mlp"],
         "algo": ["mappo", "mappo_paper"],
-        "experiment": ["converged_hmt", "converged_hsn", "default", "hour_hmt", "hour_hsn", "paper", "quick", "reference",
-                       "smoke"],
+        "experiment": ["converged_hmt", "converged_hsn", "default", "hour_hmt", "hour_hsn", "paper", "quick",
+                       "reference", "smoke"],
     }
 
 
-@pytest.mark.parametrize("preset, env, name", [("converged_hmt", "hmt", "converged"), ("converged_hsn", "hsn", "converged"),
+@pytest.mark.parametrize("preset, env, name", [("converged_hmt", "hmt", "converged"),
+                                               ("converged_hsn", "hsn", "converged"),
                                                ("hour_hmt", "hmt", "hour"), ("hour_hsn", "hsn", "hour")])
 def test_pinned_presets_pin_every_setting(preset, env, name):
     """A pinned preset names every env, arch (but its name) and algo field, so a later change of

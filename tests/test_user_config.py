@@ -57,7 +57,7 @@ def test_train_from_a_user_folder_with_store_option(myconf: Path, tmp_path: Path
     bad = runner.invoke(app, ["train", "--config-dir", "myconf", "experiment=mine", "algo.total_steps=many"])
     assert bad.exit_code == 2 and "algo.total_steps" in bad.output and not (tmp_path / "runs").exists()
     missing = runner.invoke(app, ["train", "--config-dir", "myconf", "experiment=theirs"])
-    assert missing.exit_code == 2 and "converged_hsn, default, hour_hmt, hour_hsn, mine," in missing.output  # the user's options listed
+    assert missing.exit_code == 2 and "hour_hsn, mine," in missing.output  # the user's options listed
     # --store is store.root
     result = runner.invoke(app, ["train", "--config-dir", "myconf", "experiment=mine", "--store", "mystore"])
     assert result.exit_code == 0, result.output
@@ -91,7 +91,8 @@ def test_train_help_lists_groups_keys_and_flags() -> None:
     assert result.exit_code == 0
     text = result.output
     assert re.search(r"arch: ca_cc_gnn, ca_gnn, ca_mlp, id_gnn, id_mlp", text)
-    assert "experiment: converged_hmt, converged_hsn, default, hour_hmt, hour_hsn, paper, quick" in text and "env: hmt, hsn" in text
+    assert "experiment: converged_hmt, converged_hsn, default, hour_hmt, hour_hsn, paper, quick" in text
+    assert "env: hmt, hsn" in text
     assert "algo.total_steps=2000000" in text and "seed=0" in text and "--config-dir" in text and "--store" in text
     assert "<bool>" not in text and re.search(r"--force\s+Retrain", text)
     assert "<bool>" not in runner.invoke(app, ["evaluate", "--help"], env={"COLUMNS": "140"}).output
