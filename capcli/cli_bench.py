@@ -109,6 +109,8 @@ def bench_peers(
     ),
     seed: int = typer.Option(0, help="Seed of every system."),
     quick: bool = typer.Option(False, "--quick", help="Tiny peer batches (for tests)."),
+    overrides: Optional[list[str]] = typer.Argument(
+        None, help="Hydra overrides of capcli's systems only, e.g. algo.learning_rate=0.001 (hour_hsn's setting)"),
 ) -> None:
     """Race capcli's PPO against BenchMARL MAPPO and SB3 PPO to a return on HSN; skips a peer whose extra is missing."""
     from capcli.bench.peers import DEFAULT_TARGET, run_peers_bench
@@ -117,4 +119,5 @@ def bench_peers(
         json_lines=json_lines, seconds=seconds, max_steps=max_steps,
         target=DEFAULT_TARGET if target is None else target, peer_budget=peer_budget, jobs=jobs,
         systems=[s.strip() for s in systems.split(",") if s.strip()] if systems else None, seed=seed, quick=quick,
+        capcli_overrides=overrides or [],
     )

@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+from typer.testing import CliRunner
 
 from capcli.bench import peers
+from capcli.cli import app
 from capcli.errors import UserError
 from capcli.interop import require
 
@@ -108,6 +110,16 @@ def test_bench_peers_json_tiny_budget(capsys):
     ok = {o["system"] for o in got if o["status"] == "ok"}
     assert {r["ratio"]["peer"] for r in out if "ratio" in r} == {p for p in ("benchmarl-mappo-mlp", "sb3-ppo")
                                                                   if p in ok and "capcli-ca_mlp" in ok}
+
+
+def test_capcli_overrides_reach_capcli_systems_only(capsys):
+    """``capcli bench peers algo.learning_rate=0.001``: capcli's row trains at that rate and says so; a bad
+    override is one message before any child starts."""
+    (row,) = peers.run_peers_bench(json_lines=True, systems=["capcli-ca_mlp"], seconds=0.2, quick=True,
+                                   eval_episodes=1, peer_budget=0, capcli_overrides=["algo.learning_rate=0.001"])
+    assert row.status == "ok" and "lr 0.001" in row.settings, row.settings
+    result = CliRunner().invoke(app, ["bench", "peers", "--systems", "capcli-ca_mlp", "algo.learning_rat=1"])
+    assert result.exit_code == 2 and "learning_rat" in result.output and "Traceback" not in result.output
 
 
 def test_vs_vmas_tiny(capsys):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import io
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +17,7 @@ import torch
 from capcli.bench.budget import ENV, TEAM_SIZE, Budget
 
 
-def train_capcli(arch: str, budget: Budget, seed: int) -> str:
+def train_capcli(arch: str, budget: Budget, seed: int, overrides: Sequence[str] = ()) -> str:
     """capcli's PPO as ``capcli train`` runs it: ``ppo.train`` on the composed config (its log and checkpoints
     in a temporary run folder, their cost in the training wall time), the budget asked after every update."""
     from capcli.orchestration.config import compose
@@ -24,7 +25,7 @@ def train_capcli(arch: str, budget: Budget, seed: int) -> str:
     from capcli.store.runs import RunDir
 
     # total_steps: the budget's steps (the race stops on the budget; annealing, when on, spans the budget)
-    cfg = compose([f"env={ENV}", f"arch={arch}", f"seed={seed}", f"algo.total_steps={budget.max_steps}",
+    cfg = compose([f"env={ENV}", *overrides, f"arch={arch}", f"seed={seed}", f"algo.total_steps={budget.max_steps}",
                    "device=cpu", "torch_threads=1"])
     algo = cfg.algo
     live: list[Parts] = []

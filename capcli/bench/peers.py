@@ -65,7 +65,8 @@ def missing_extra(system: str) -> str:
 
 
 def run_system(system: str, seconds: float, max_steps: int, target: float, seed: int = 0,
-               eval_episodes: int = 4, quick: bool = False, stop_at_target: bool = False) -> PeerRow:
+               eval_episodes: int = 4, quick: bool = False, stop_at_target: bool = False,
+               capcli_overrides: Sequence[str] = ()) -> PeerRow:
     """Train one system in this process (one torch thread) and return its row."""
     import tempfile
 
@@ -75,7 +76,7 @@ def run_system(system: str, seconds: float, max_steps: int, target: float, seed:
     budget = Budget(row, seconds, max_steps, GreedyEval(ENV, eval_episodes), stop_at_target=stop_at_target)
     try:
         if system.startswith("capcli-"):
-            row.settings = peer_systems.train_capcli(system.removeprefix("capcli-"), budget, seed)
+            row.settings = peer_systems.train_capcli(system.removeprefix("capcli-"), budget, seed, capcli_overrides)
         elif system.startswith("benchmarl-"):
             with tempfile.TemporaryDirectory() as tmp:
                 row.settings = peer_systems.train_benchmarl(system.endswith("gnn"), budget, seed, tmp, quick)
@@ -126,7 +127,7 @@ def _run_child(args: dict, timeout: float) -> dict:
 def race(systems: Sequence[str] = SYSTEMS, seconds: float = 120.0, max_steps: int = 10**9,
          target: float = DEFAULT_TARGET, seed: int = 0, eval_episodes: int = 4, quick: bool = False,
          on_row: Callable[[PeerRow], None] | None = None, peer_budget: float = PEER_BUDGET,
-         jobs: int = 1) -> list[PeerRow]:
+         jobs: int = 1, capcli_overrides: Sequence[str] = ()) -> list[PeerRow]:
     """Each system in a fresh child interpreter; skipped systems say why.
 
     capcli's systems run first, for ``seconds`` each or until they reach ``target``. Each peer then gets
@@ -157,7 +158,8 @@ def race(systems: Sequence[str] = SYSTEMS, seconds: float = 120.0, max_steps: in
             return PeerRow(system, "skipped", reason=reason, target=target)
         budget = budget_of(system)
         args = dict(system=system, seconds=budget, max_steps=max_steps, target=target, seed=seed,
-                    eval_episodes=eval_episodes, quick=quick, stop_at_target=stop)
+                    eval_episodes=eval_episodes, quick=quick, stop_at_target=stop,
+                    capcli_overrides=list(capcli_overrides))
         got = _run_child(args, timeout=budget * 20 + 600)
         got["curve"] = [tuple(c) for c in got.get("curve", [])]
         for k in ("best_return", "final_return"):
@@ -254,9 +256,14 @@ def _fmt(x, spec: str, none: str = "-") -> str:
 def run_peers_bench(json_lines: bool = False, seconds: float = 120.0, max_steps: int = 10**9,
                     target: float = DEFAULT_TARGET, systems: Sequence[str] | None = None, seed: int = 0,
                     eval_episodes: int = 4, quick: bool = False, peer_budget: float = PEER_BUDGET,
-                    jobs: int = 1) -> list[PeerRow]:
-    """The race, printed as a table (or one JSON object per system with ``--json``), then the ratios."""
+                    jobs: int = 1, capcli_overrides: Sequence[str] = ()) -> list[PeerRow]:
+    """The race, printed as a table (or one JSON object per system with ``--json``), then the ratios.
+    ``capcli_overrides``: Hydra overrides of capcli's systems (a setting of capcli's, as a peer's tuned row is)."""
     systems = tuple(systems) if systems else SYSTEMS
+    if capcli_overrides:
+        from capcli.orchestration.config import compose
+
+        compose([f"env={ENV}", *capcli_overrides])  # a bad override: one message here, before any child
 
     def show(row: PeerRow) -> None:
         if json_lines:
@@ -285,7 +292,7 @@ def run_peers_bench(json_lines: bool = False, seconds: float = 120.0, max_steps:
         print(f"{'system':<22} {'steps/s':>9} {'steps':>9} {'wall s':>7} {'budget':>7} {'to target (s / steps)':>22} "
               f"{'best':>8} {'RSS MB':>7}")
     rows = race(systems, seconds, max_steps, target, seed, eval_episodes, quick, on_row=show,
-                peer_budget=peer_budget, jobs=jobs)
+                peer_budget=peer_budget, jobs=jobs, capcli_overrides=capcli_overrides)
     rs = ratios(rows)
     if json_lines:
         for r in rs:
