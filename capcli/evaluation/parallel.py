@@ -20,11 +20,14 @@ from typing import Any
 
 from capcli import stopping
 from capcli.console import stderr_console
-from capcli.evaluation.command import EvalOptions, Outcome, evaluate_one
+from capcli.evaluation.options import EvalOptions, Outcome
+
+EvaluateOne = Callable[..., Outcome]
+"""``command.evaluate_one``, passed in (a module-level function pickles by name): parallel stays below command."""
 
 
-def _worker(run_path: str, options: EvalOptions, sizes: list[int], teams: dict[int, Any]
-            ) -> tuple[Outcome, list[tuple[int, float]]]:
+def _worker(evaluate_one: EvaluateOne, run_path: str, options: EvalOptions, sizes: list[int],
+            teams: dict[int, Any]) -> tuple[Outcome, list[tuple[int, float]]]:
     """One run, in a worker: its outcome and each size's mean return (for the parent's progress)."""
     import torch
 
@@ -38,7 +41,7 @@ def _worker(run_path: str, options: EvalOptions, sizes: list[int], teams: dict[i
     return outcome, means
 
 
-def evaluate_in_workers(todo: Sequence[Any], options: EvalOptions, sizes: list[int],
+def evaluate_in_workers(evaluate_one: EvaluateOne, todo: Sequence[Any], options: EvalOptions, sizes: list[int],
                         teams_by_env: dict[str, dict[int, Any]], advance: Callable[[str], None]) -> list[Outcome]:
     """Every run of ``todo`` on ``options.jobs`` workers; their outcomes, in the order they finished."""
     outcomes: list[Outcome] = []
@@ -46,7 +49,7 @@ def evaluate_in_workers(todo: Sequence[Any], options: EvalOptions, sizes: list[i
     pending: dict[Future, Any] = {}
     try:
         for run in todo:
-            pending[executor.submit(_worker, str(run.path), options, sizes, teams_by_env[run.env])] = run
+            pending[executor.submit(_worker, evaluate_one, str(run.path), options, sizes, teams_by_env[run.env])] = run
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for future in done:

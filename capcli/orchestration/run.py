@@ -169,8 +169,8 @@ def done_outcome(cfg: TrainConfig) -> dict[str, Any] | None:
     if cfg.force:
         return None
     run = run_dir_for(cfg)
-    if run.link_problem():
-        return None
+    if not run.run_json_path.exists() or run.link_problem():
+        return None  # nothing finished here; and taking the lock would make the run's folder before its job
     try:
         with run.lock():
             record = run.read_run_json()

@@ -267,7 +267,8 @@ def mean_difference(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> Compa
     tasks = len(xs)
 
     def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        return sum(np.mean(samples[t], axis=-1) - np.mean(samples[tasks + t], axis=-1) for t in range(tasks)) / tasks
+        return np.asarray(sum(np.mean(samples[t], axis=-1) - np.mean(samples[tasks + t], axis=-1)
+                              for t in range(tasks)) / tasks)
 
     estimate = float(statistic(*xs, *ys))
     low, high = bootstrap_ci([*xs, *ys], statistic)
