@@ -66,11 +66,15 @@ def bench_study(
                                             "one per core)."),
     updates: int = typer.Option(3, help="PPO updates measured per kind of job."),
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per kind of job, then the total."),
+    alone: bool = typer.Option(False, "--alone", help="Skip the side-by-side measurement: each trainer at its "
+                               "speed alone times min(1, cores/processes) (optimistic on small VMs)."),
 ) -> None:
-    """The projected training wall time of a sweep on this machine, from a short measurement of each kind of job."""
+    """The projected training wall time of a sweep on this machine, from a short measurement of each kind of job
+    alone and of the busiest kind in one copy per trainer side by side."""
     from capcli.bench.study import run_study_bench
 
-    run_study_bench([o for o in overrides if o != "-m"], processes=processes, updates=updates, json_lines=json_lines)
+    run_study_bench([o for o in overrides if o != "-m"], processes=processes, updates=updates, json_lines=json_lines,
+                    alone=alone)
 
 
 @bench_app.command("to-target")
