@@ -33,6 +33,18 @@ def test_bench_train_prints_a_row_per_env_and_arch():
     assert bad.exit_code == 2 and "--updates must be >= 1" in bad.output
 
 
+def test_bench_train_runs_at_the_thread_counts_it_is_given():
+    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
+    result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", "env=hsn", "arch=ca_mlp",
+                                 "torch_threads=3,2", *tiny])
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    assert [(r["env"], r["arch"], r["threads"]) for r in rows] == [("hsn", "ca_mlp", 2), ("hsn", "ca_mlp", 3)]
+    bad = runner.invoke(app, ["bench", "train", "env=hsn", "torch_threads=0"])
+    assert bad.exit_code == 2 and "torch_threads=0: expected whole numbers >= 1" in bad.output
+    assert "Traceback" not in bad.output
+
+
 def test_bench_train_numbers_are_the_real_trainers(tmp_path):
     """A row is ``ppo.train`` itself (final checkpoint, progress.csv): its phase figures are the fastest of the
     trainer's own logged timings after the warm-up update, on the thread count it was asked for."""

@@ -153,21 +153,32 @@ def _named(group: str, overrides: Sequence[str]) -> list[str]:
     return []
 
 
+def _thread_counts(values: list[str]) -> list[int]:
+    """``torch_threads=N`` (or ``=1,4``) among the overrides: the rows' thread counts, instead of 1 and all."""
+    try:
+        counts = [int(v) for v in values]
+    except ValueError:
+        counts = [0]
+    if any(c < 1 for c in counts):
+        raise UserError(f"torch_threads={','.join(values)}: expected whole numbers >= 1, e.g. torch_threads=1,2")
+    return sorted(set(counts))
+
+
 def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = ()) -> list[TrainBenchRow]:
     """Print one row per (threads, env, arch): 1 torch thread, then all of torch's threads if more.
 
-    ``overrides``: Hydra overrides of the composed config (e.g. ``algo.num_envs=256``); ``env=`` and ``arch=``
-    (comma lists too) choose the rows."""
+    ``overrides``: Hydra overrides of the composed config (e.g. ``algo.num_envs=256``); ``env=``, ``arch=`` and
+    ``torch_threads=`` (comma lists too) choose the rows."""
     if updates < 1:
         raise UserError(f"--updates must be >= 1, got {updates}")
     rows = []
     if not json_lines:
         print(f"{'env':4} {'arch':10} {'B x T':>8} {'thr':>3} {'e2e sps':>9} {'rollout':>8} {'update':>7} "
               f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
-    threads = torch.get_num_threads()
     envs, archs = _named("env", overrides) or ["hsn", "hmt"], _named("arch", overrides) or list(ARCHS)
-    rest = [o for o in overrides if o.split("=")[0] not in ("env", "arch")]
-    for n_threads, env, arch in [(n, e, a) for n in sorted({1, threads}) for e in envs for a in archs]:
+    thread_counts = _thread_counts(_named("torch_threads", overrides)) or sorted({1, torch.get_num_threads()})
+    rest = [o for o in overrides if o.split("=")[0] not in ("env", "arch", "torch_threads")]
+    for n_threads, env, arch in [(n, e, a) for n in thread_counts for e in envs for a in archs]:
         row = bench_one(env, arch, updates, rest, threads=n_threads)  # the trainer applies torch_threads
         rows.append(row)
         if json_lines:
