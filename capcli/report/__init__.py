@@ -2,10 +2,11 @@
 
 ``build_report(store, experiment, out)`` re-runs on whatever the store holds: missing runs and
 splits are listed and unreadable files named, never fatal. What it cannot vouch for is refused
-(``load.refuse_unvouched``): runs without a readable config, runs not done and partial episode
+(``vouch.refuse_unvouched``): runs without a readable config, runs not done and partial episode
 files, the last two unless ``allow_unfinished`` / ``allow_partial`` let them in with a label.
-Parts: ``load`` (store -> frames), ``stats`` (seed scores, bootstrap CIs, comparisons), ``tables``,
-``figures``, ``claims``, ``document`` (REPORT.md); ``spec`` holds the archs' order, labels and colours and the metrics.
+Parts: ``load`` (store -> frames), ``vouch`` (what is refused or labelled), ``stats`` (seed scores,
+bootstrap CIs, comparisons), ``tables``, ``figures``, ``claims``, ``document`` (REPORT.md); ``spec`` holds the
+archs' order, labels and colours and the metrics.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     ``allow_unfinished``: pool runs that are not done; ``allow_partial``: pool repaired or short episode
     files; either way REPORT.md lists them at a glance. ``compare``: config keys whose settings are put side
     by side (``report.compare``) instead of the paper's claims; ``test_metrics``: the metrics it tests (all)."""
-    from capcli.report import claims, document, figures, load, setup, stats, tables
+    from capcli.report import claims, document, figures, load, setup, stats, tables, vouch
 
     start = time.perf_counter()
     store = Path(store)
@@ -40,7 +41,7 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
         from capcli.report.compare import check_keys
 
         check_keys(data.setups, compare)
-    load.refuse_unvouched(data, allow_unfinished, allow_partial, compare)
+    vouch.refuse_unvouched(data, allow_unfinished, allow_partial, compare)
     if compare:
         from capcli.report.compare import write_report
 
