@@ -36,8 +36,8 @@ def test_a_sweep_is_measured_and_what_is_done_costs_nothing(tmp_path):
     assert abs(total["projected_wall_s"] - 2048 / kind["env_steps_per_s"]) < 1.0  # one trainer: both jobs in a row
     result = runner.invoke(app, ["train", "experiment=smoke", "env=hsn", "arch=ca_mlp", "seed=0", f"store.root={root}"])
     assert result.exit_code == 0, result.output
-    (kind, total) = _study(root)
-    assert (kind["todo"], kind["steps_left"]) == (1, 1024)
+    (kind, total) = _study(root, "--alone")  # the side-by-side spawn has its own test below
+    assert (kind["todo"], kind["steps_left"]) == (1, 1024) and total["side_by_side"] == 1.0
     result = runner.invoke(app, ["train", "experiment=smoke", "env=hsn", "arch=ca_mlp", "seed=1", f"store.root={root}"])
     assert result.exit_code == 0, result.output
     (kind, total) = _study(root)
