@@ -134,13 +134,13 @@ def project(overrides: Sequence[str], processes: int | None = None, updates: int
     """(job kinds, projected wall seconds, processes, cores, side-by-side factor). ``measure`` defaults to
     ``bench train``'s row for the job, ``together`` to ``measure_together``; ``alone`` skips it and uses
     ``min(1, cores / processes)``."""
-    from capcli.bench.train import bench_one
-
     cores = os.cpu_count() or 1
     processes = cores if processes is None else processes
     if processes < 1 or updates < 1:
         raise UserError(f"--processes and --updates must be >= 1, got {processes} and {updates}")
     if measure is None:
+        from capcli.bench.train import bench_one  # torch: only when something is measured here
+
         def measure(job: list[str], cfg) -> float:
             env, arch, rest, threads = _bench_args(job, cfg)
             return bench_one(env, arch, updates, rest, threads=threads).end_to_end_sps
