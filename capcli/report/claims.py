@@ -11,12 +11,13 @@ they are worth by simulation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
+# The claims themselves are data (report.paper_claims); this module tests and decides them.
+from capcli.report.paper_claims import CA_ARCHS, CLAIMS, ID_ARCHS, PAPER_ARCHS, PAPER_ENVS, Check, Claim
 from capcli.report.spec import ENV_TITLE, METRIC_BY_COLUMN, SPLIT_TITLE, arch_label
 from capcli.report.stats import (
     Comparison,
@@ -27,12 +28,9 @@ from capcli.report.stats import (
     shifted_pvalues,
 )
 
-# The paper's architectures and envs, named here rather than taken from the registry: a user's arch appears in
-# the tables and figures, never in the paper's claims (add a claim of your own for it).
-ID_ARCHS: tuple[str, ...] = ("id_mlp", "id_gnn")
-CA_ARCHS: tuple[str, ...] = ("ca_mlp", "ca_gnn", "ca_cc_gnn")
-PAPER_ARCHS: tuple[str, ...] = ID_ARCHS + CA_ARCHS
-PAPER_ENVS: tuple[str, ...] = ("hmt", "hsn")
+__all__ = ["ALPHA", "CA_ARCHS", "CLAIMS", "DECISION_RULES", "FAILS", "HOLDS", "ID_ARCHS", "INCONCLUSIVE", "MIN_SEEDS",
+           "PAPER_ARCHS", "PAPER_ENVS", "Check", "CheckResult", "Claim", "ClaimResult", "decide", "evaluate_claims",
+           "labelled", "render_claims", "run_check", "seed_lookup"]
 
 MIN_SEEDS = 3          # 3 vs 3 seeds all ordered one way happens by chance with p = 1/20
 ALPHA = 0.05
@@ -80,148 +78,6 @@ DECISION_RULES = f"""\
   (docs/results/converged/calibration.md).
 """
 
-class Check(NamedTuple):
-    kind: str          # "better" | "comparable" | "no_worse"
-    metric: str
-    a: str
-    b: str
-
-    def describe(self) -> str:
-        m = METRIC_BY_COLUMN[self.metric].label
-        a, b = arch_label(self.a), arch_label(self.b)
-        if self.kind == "better":
-            word = "higher" if METRIC_BY_COLUMN[self.metric].higher_is_better else "lower"
-            return f"{a} beats {b} on {m} ({word} is better)"
-        if self.kind == "comparable":
-            return f"{a} comparable to {b} on {m}"
-        more = "less" if METRIC_BY_COLUMN[self.metric].higher_is_better else "more"
-        return f"{a} needs no {more} {m} than {b}"
-
-
-@dataclass(frozen=True)
-class Claim:
-    key: str
-    env: str
-    split: str
-    sizes: tuple[int, ...]
-    text: str
-    checks: tuple[Check, ...]
-    source: str = ""
-    """The paper's words this claim tests, with their line in ``capcomm_corl2023.tex``."""
-
-
-PAPER = "capcomm_corl2023.tex"
-SOURCES = {
-    "C1": f"{PAPER}:195 (Fig. 3 caption): \"capability-aware policies performed comparably to ID-based "
-          "policies in terms of both average return [...] and task-specific metrics\"; the abstract (:71): "
-          "\"comparable performance on the training set\". The text (:207) says more: \"capability-based "
-          "policies took fewer steps per episode [...] to achieve comparable rewards\". capcli tests the "
-          "caption's and the abstract's reading (no more steps, comparable return), the weaker of the two.",
-    "C2": f"{PAPER}:212: \"all capability-aware methods outperformed ID-based methods in return and "
-          "task-specific metrics [...] CA(MLP) resulted in fewer steps per episode (lowest mean and variance) "
-          "across all team sizes, and outperformed both the other capability-based and communication-enabled "
-          "baselines\".",
-    "C3": f"{PAPER}:262 (Fig. 5 caption): \"policies that are only aware of capabilities (CA(MLP) and "
-          "CA(GNN)) outperformed policies that also communicated capabilities (CA+CC(GNN)) in terms of average "
-          "number of steps\".",
-    "C4": f"{PAPER}:540 (Fig. 12 caption): \"Policies with capability awareness outperform agent ID methods "
-          "at meeting the total material quota with a minimal number of steps when generalizing to new, large "
-          "team compositions. Capability-awareness methods without communication of capabilities (i.e. CA(MLP) "
-          "& CA(GNN)) outperform methods with capability communication for this task.\"",
-    "C5": f"{PAPER}:279-280: \"All policies except CA(MLP) performed comparably [...] Further, CA+CC(GNN) "
-          "and ID(GNN) perform similarly but marginally better than the other baselines.\"",
-    "C6": f"{PAPER}:312 (Fig. 7 caption): \"capability-based policies consistently outperformed ID-based "
-          "baselines in terms of average return [...] combining awareness and communication of capabilities "
-          "resulted in the best generalization performance\"; :288: \"CA+CC(GNN) in particular consistently "
-          "outperformed all other policies\".",
-    "C7": f"{PAPER}:319: \"Both GNN-based policies (CA(GNN) and CA+CC(GNN)) considerably outperform the "
-          "CA(MLP) policy [...] CA+CC(GNN) [...] consistently outperforms CA(GNN)\".",
-}
-
-
-def _pairs(kind: str, metric: str, winners, losers) -> list[Check]:
-    return [Check(kind, metric, a, b) for a in winners for b in losers if a != b]
-
-
-def _unique(checks: list[Check]) -> tuple[Check, ...]:
-    return tuple(dict.fromkeys(checks))
-
-
-GOOD_HSN = ("id_mlp", "id_gnn", "ca_gnn", "ca_cc_gnn")
-
-CLAIMS: tuple[Claim, ...] = (
-    Claim(
-        "C1",
-        "hmt",
-        "train",
-        (4,),
-        "HMT, training teams: capability-aware archs need no more steps than ID archs, with comparable return.",
-        _unique(_pairs("no_worse", "steps", CA_ARCHS, ID_ARCHS) + _pairs("comparable", "return", CA_ARCHS, ID_ARCHS)),
-    ),
-    Claim(
-        "C2",
-        "hmt",
-        "new-teams",
-        (3, 4, 5),
-        "HMT, new teams (3, 4, 5): CA archs beat ID archs on return and steps; CA(MLP) takes the fewest steps.",
-        _unique(
-            _pairs("better", "return", CA_ARCHS, ID_ARCHS)
-            + _pairs("better", "steps", CA_ARCHS, ID_ARCHS)
-            + _pairs("better", "steps", ("ca_mlp",), ID_ARCHS + CA_ARCHS)
-        ),
-    ),
-    Claim(
-        "C3",
-        "hmt",
-        "new-robots",
-        (3, 4, 5),
-        "HMT, new robots: CA(MLP) and CA(GNN) need fewer steps than CA+CC(GNN).",
-        _unique(_pairs("better", "steps", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",))),
-    ),
-    Claim(
-        "C4",
-        "hmt",
-        "large-teams",
-        (8, 10, 15),
-        "HMT, large teams (8, 10, 15): CA archs beat ID archs on steps; CA(MLP) and CA(GNN) beat CA+CC(GNN).",
-        _unique(_pairs("better", "steps", CA_ARCHS, ID_ARCHS)
-                + _pairs("better", "steps", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",))),
-    ),
-    Claim(
-        "C5",
-        "hsn",
-        "train",
-        (4,),
-        "HSN, training teams: every arch but CA(MLP) reaches comparable return; CA(MLP) is worse; "
-        "CA+CC(GNN) and ID(GNN) are marginally better than the others.",
-        _unique(
-            [Check("comparable", "return", a, b) for i, a in enumerate(GOOD_HSN) for b in GOOD_HSN[i + 1 :]]
-            + _pairs("better", "return", GOOD_HSN, ("ca_mlp",))
-            + _pairs("better", "return", ("ca_cc_gnn", "id_gnn"), ("id_mlp", "ca_gnn"))
-        ),
-    ),
-    Claim(
-        "C6",
-        "hsn",
-        "new-teams",
-        (3, 4, 5),
-        "HSN, new teams: CA+CC(GNN) has the best return; both ID archs are below all CA archs.",
-        _unique(
-            _pairs("better", "return", ("ca_cc_gnn",), ID_ARCHS + CA_ARCHS)
-            + _pairs("better", "return", CA_ARCHS, ID_ARCHS)
-        ),
-    ),
-    Claim(
-        "C7",
-        "hsn",
-        "new-robots",
-        (3, 4, 5),
-        "HSN, new robots: CA+CC(GNN) > CA(GNN) > CA(MLP) in return.",
-        (Check("better", "return", "ca_cc_gnn", "ca_gnn"), Check("better", "return", "ca_gnn", "ca_mlp")),
-    ),
-)
-
-CLAIMS = tuple(replace(c, source=SOURCES[c.key]) for c in CLAIMS)
 
 
 @dataclass
