@@ -48,7 +48,8 @@ def bench_train(
     json_lines: bool = typer.Option(False, "--json", help="One JSON object per line."),
     updates: int = typer.Option(3, help="PPO updates measured per architecture."),
     overrides: Optional[list[str]] = typer.Argument(
-        None, help="Hydra overrides of the benchmarked config, e.g. algo.num_envs=256"
+        None, help="Hydra overrides of the benchmarked config, e.g. algo.num_envs=256; env=, arch= and "
+        "torch_threads= (comma lists too) choose the rows. Without env=: both envs, or the experiment's own."
     ),
 ) -> None:
     """Training throughput per env and architecture: end to end, rollout, update, compute bound."""

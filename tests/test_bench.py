@@ -45,6 +45,16 @@ def test_bench_train_runs_at_the_thread_counts_it_is_given():
     assert "Traceback" not in bad.output
 
 
+def test_bench_train_of_a_pinned_preset_benches_the_presets_env():
+    """hour_hmt sets HMT's own keys (env.variant=per_unit): its rows are HMT's, not a refused HSN row."""
+    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
+    result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", "experiment=hour_hmt", "arch=ca_mlp",
+                                 "torch_threads=1", *tiny])
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    assert [(r["env"], r["arch"], r["num_envs"]) for r in rows] == [("hmt", "ca_mlp", 2)]
+
+
 def test_bench_train_numbers_are_the_real_trainers(tmp_path):
     """A row is ``ppo.train`` itself (final checkpoint, progress.csv): its phase figures are the fastest of the
     trainer's own logged timings after the warm-up update, on the thread count it was asked for."""

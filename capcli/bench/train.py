@@ -153,6 +153,14 @@ def _named(group: str, overrides: Sequence[str]) -> list[str]:
     return []
 
 
+def _experiment_env(overrides: Sequence[str]) -> list[str]:
+    """Both envs; with ``experiment=`` named, the env that experiment composes to (a pinned preset such as
+    ``hour_hmt`` sets its env's own keys, which the other env would refuse)."""
+    if not _named("experiment", overrides):
+        return ["hsn", "hmt"]
+    return [compose(list(overrides)).env.name]
+
+
 def _thread_counts(values: list[str]) -> list[int]:
     """``torch_threads=N`` (or ``=1,4``) among the overrides: the rows' thread counts, instead of 1 and all."""
     try:
@@ -168,16 +176,17 @@ def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = (
     """Print one row per (threads, env, arch): 1 torch thread, then all of torch's threads if more.
 
     ``overrides``: Hydra overrides of the composed config (e.g. ``algo.num_envs=256``); ``env=``, ``arch=`` and
-    ``torch_threads=`` (comma lists too) choose the rows."""
+    ``torch_threads=`` (comma lists too) choose the rows. Without ``env=``, both envs, or the experiment's own env
+    when ``experiment=`` is named."""
     if updates < 1:
         raise UserError(f"--updates must be >= 1, got {updates}")
     rows = []
     if not json_lines:
         print(f"{'env':4} {'arch':10} {'B x T':>8} {'thr':>3} {'e2e sps':>9} {'rollout':>8} {'update':>7} "
               f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
-    envs, archs = _named("env", overrides) or ["hsn", "hmt"], _named("arch", overrides) or list(ARCHS)
-    thread_counts = _thread_counts(_named("torch_threads", overrides)) or sorted({1, torch.get_num_threads()})
     rest = [o for o in overrides if o.split("=")[0] not in ("env", "arch", "torch_threads")]
+    envs, archs = _named("env", overrides) or _experiment_env(rest), _named("arch", overrides) or list(ARCHS)
+    thread_counts = _thread_counts(_named("torch_threads", overrides)) or sorted({1, torch.get_num_threads()})
     for n_threads, env, arch in [(n, e, a) for n in thread_counts for e in envs for a in archs]:
         row = bench_one(env, arch, updates, rest, threads=n_threads)  # the trainer applies torch_threads
         rows.append(row)
