@@ -10,6 +10,7 @@ from capcli.cli import app
 from capcli.study import ARCHS, ENVS
 
 runner = CliRunner()
+TINY = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
 
 
 def test_bench_env_prints_a_row_per_env_and_batch_size():
@@ -23,8 +24,7 @@ def test_bench_env_prints_a_row_per_env_and_batch_size():
 
 
 def test_bench_train_prints_a_row_per_env_and_arch():
-    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
-    result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", *tiny])
+    result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", *TINY])
     assert result.exit_code == 0, result.output
     rows = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     assert {(r["env"], r["arch"]) for r in rows} >= {(e, a) for e in ENVS for a in ARCHS}
@@ -34,9 +34,8 @@ def test_bench_train_prints_a_row_per_env_and_arch():
 
 
 def test_bench_train_runs_at_the_thread_counts_it_is_given():
-    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
     result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", "env=hsn", "arch=ca_mlp",
-                                 "torch_threads=3,2", *tiny])
+                                 "torch_threads=3,2", *TINY])
     assert result.exit_code == 0, result.output
     rows = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     assert [(r["env"], r["arch"], r["threads"]) for r in rows] == [("hsn", "ca_mlp", 2), ("hsn", "ca_mlp", 3)]
@@ -47,9 +46,8 @@ def test_bench_train_runs_at_the_thread_counts_it_is_given():
 
 def test_bench_train_of_a_pinned_preset_benches_the_presets_env():
     """hour_hmt sets HMT's own keys (env.variant=per_unit): its rows are HMT's, not a refused HSN row."""
-    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
     result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", "experiment=hour_hmt", "arch=ca_mlp",
-                                 "torch_threads=1", *tiny])
+                                 "torch_threads=1", *TINY])
     assert result.exit_code == 0, result.output
     rows = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     assert [(r["env"], r["arch"], r["num_envs"]) for r in rows] == [("hmt", "ca_mlp", 2)]
@@ -65,9 +63,8 @@ def test_bench_train_numbers_are_the_real_trainers(tmp_path):
 
     from capcli.bench.train import bench_one
 
-    tiny = ["algo.num_envs=2", "algo.num_steps=4", "algo.num_minibatches=1", "algo.update_epochs=1", "arch.hidden=8"]
     before = torch.get_num_threads()
-    row = bench_one("hmt", "ca_mlp", 2, tiny, threads=1, run_dir=tmp_path)
+    row = bench_one("hmt", "ca_mlp", 2, TINY, threads=1, run_dir=tmp_path)
     assert torch.get_num_threads() == before and row.threads == 1
     final = torch.load(tmp_path / "checkpoints" / "final.pt", weights_only=True)
     assert final["counters"]["steps"] == 3 * 8 and final["counters"]["updates"] == 3
