@@ -112,14 +112,27 @@ def test_bench_peers_json_tiny_budget(capsys):
                                                                   if p in ok and "capcli-ca_mlp" in ok}
 
 
-def test_capcli_overrides_reach_capcli_systems_only(capsys):
-    """``capcli bench peers algo.learning_rate=0.001``: capcli's row trains at that rate and says so; a bad
-    override is one message before any child starts."""
-    (row,) = peers.run_peers_bench(json_lines=True, systems=["capcli-ca_mlp"], seconds=0.2, quick=True,
-                                   eval_episodes=1, peer_budget=0, capcli_overrides=["algo.learning_rate=0.001"])
-    assert row.status == "ok" and "lr 0.001" in row.settings, row.settings
+def test_capcli_overrides_reach_capcli_and_the_sb3_row_at_capcli_settings(capsys):
+    """``capcli bench peers algo.learning_rate=0.001``: capcli's row trains at that rate and says so, and so does
+    ``sb3-ppo-tuned`` (capcli's settings, whatever they are); a bad override is one message before any child."""
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("supersuit")
+    rows = peers.run_peers_bench(json_lines=True, systems=["capcli-ca_mlp", "sb3-ppo-tuned"], seconds=0.2, quick=True,
+                                 eval_episodes=1, peer_budget=0, capcli_overrides=["algo.learning_rate=0.001"])
+    assert [r.status for r in rows] == ["ok", "ok"], [r.reason for r in rows]
+    assert all("lr 0.001" in r.settings for r in rows), [r.settings for r in rows]
     result = CliRunner().invoke(app, ["bench", "peers", "--systems", "capcli-ca_mlp", "algo.learning_rat=1"])
     assert result.exit_code == 2 and "learning_rat" in result.output and "Traceback" not in result.output
+
+
+def test_sb3_tuned_is_capcli_default_ppo_settings_in_sb3_terms():
+    from capcli.bench.peer_systems import sb3_tuned_settings
+
+    # conf/algo/mappo.yaml: 81 steps, 4 epochs x 4 minibatches, Adam 5e-4, entropy 0.01; 16 copies x 4 robots
+    assert sb3_tuned_settings() == dict(n_steps=81, n_epochs=4, learning_rate=5e-4, ent_coef=0.01, gae_lambda=0.95,
+                                        gamma=0.99, batch_size=81 * 16 * 4 // 4)
+    faster = sb3_tuned_settings(["algo.learning_rate=0.001", "algo.num_minibatches=8"], copies=2)
+    assert faster["learning_rate"] == 0.001 and faster["batch_size"] == 81 * 2 * 4 // 8
 
 
 def test_vs_vmas_tiny(capsys):

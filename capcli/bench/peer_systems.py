@@ -120,13 +120,21 @@ def train_benchmarl(gnn: bool, budget: Budget, seed: int, tmp: str, quick: bool 
             f"{config.on_policy_collected_frames_per_batch} frames per iteration")
 
 
-SB3_TUNED = dict(n_steps=81, n_epochs=4, learning_rate=5e-4, ent_coef=0.01, gae_lambda=0.95, gamma=0.99)
-"""``sb3-ppo-tuned``: capcli's own PPO settings (81-step rollouts, 4 epochs x 4 minibatches, lr 5e-4, entropy
-0.01), which train HSN in capcli: the race then differs in the implementation alone. ``sb3-ppo`` is SB3's
-published defaults (2048-step rollouts, 10 epochs of minibatches of 64, lr 3e-4, no entropy bonus)."""
+def sb3_tuned_settings(capcli_overrides: Sequence[str] = (), copies: int = 16) -> dict[str, Any]:
+    """``sb3-ppo-tuned``: SB3's PPO at the settings capcli's systems race with (at capcli's defaults 81-step
+    rollouts, 4 epochs x 4 minibatches, lr 5e-4, entropy 0.01; ``capcli_overrides`` apply to both), so the race
+    then differs in the implementation alone. ``sb3-ppo`` is SB3's published defaults (2048-step rollouts,
+    10 epochs of minibatches of 64, lr 3e-4, no entropy bonus)."""
+    from capcli.orchestration.config import compose
+
+    algo = compose([f"env={ENV}", *capcli_overrides]).algo
+    return dict(n_steps=algo.num_steps, n_epochs=algo.update_epochs, learning_rate=algo.learning_rate,
+                ent_coef=algo.ent_coef, gae_lambda=algo.gae_lambda, gamma=algo.gamma,
+                batch_size=algo.num_steps * copies * TEAM_SIZE // algo.num_minibatches)
 
 
-def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: bool = False) -> str:
+def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: dict[str, Any] | None = None) -> str:
+    """SB3 PPO at its defaults, or at ``tuned`` (``sb3_tuned_settings``)."""
     import supersuit as ss
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -145,8 +153,8 @@ def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: bool = False) 
     set_random_seed(seed)
     venv = VecMonitor(venv)
     settings: dict[str, Any]
-    if tuned:
-        settings = dict(SB3_TUNED, batch_size=SB3_TUNED["n_steps"] * copies * TEAM_SIZE // 4)
+    if tuned is not None:
+        settings = dict(tuned)
     else:
         settings = {"n_steps": 64} if copies < 16 else {}  # the tests' tiny budget: a first update in seconds
     model = PPO("MlpPolicy", venv, verbose=0, device="cpu", **settings)
@@ -178,7 +186,7 @@ def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: bool = False) 
         budget.checkpoint(model.num_timesteps // TEAM_SIZE, act)
     venv.close()
     rollout = model.n_steps * copies * TEAM_SIZE
-    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, {'tuned (capcli-s settings)' if tuned else 'defaults'}"
+    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, {'tuned (capcli-s settings)' if tuned is not None else 'defaults'}"
             f", parameter sharing via SuperSuit {_version('supersuit')} agents-as-envs ({copies} envs x {TEAM_SIZE} "
             f"robots), n_steps {model.n_steps}, {model.n_epochs} epochs x {rollout // model.batch_size} minibatches "
             f"of {model.batch_size}, lr {model.learning_rate}, entropy {model.ent_coef}; decentralised critic "

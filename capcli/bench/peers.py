@@ -81,8 +81,9 @@ def run_system(system: str, seconds: float, max_steps: int, target: float, seed:
             with tempfile.TemporaryDirectory() as tmp:
                 row.settings = peer_systems.train_benchmarl(system.endswith("gnn"), budget, seed, tmp, quick)
         elif system in ("sb3-ppo", "sb3-ppo-tuned"):
-            row.settings = peer_systems.train_sb3(budget, seed, copies=2 if quick else 16,
-                                                  tuned=system.endswith("tuned"))
+            copies = 2 if quick else 16
+            tuned = peer_systems.sb3_tuned_settings(capcli_overrides, copies) if system.endswith("tuned") else None
+            row.settings = peer_systems.train_sb3(budget, seed, copies=copies, tuned=tuned)
         else:
             raise ValueError(f"unknown system {system!r}; expected one of {list(SYSTEMS)}")
     except ValueError:
