@@ -186,7 +186,8 @@ def train_sb3(budget: Budget, seed: int, copies: int = 16, tuned: dict[str, Any]
         budget.checkpoint(model.num_timesteps // TEAM_SIZE, act)
     venv.close()
     rollout = model.n_steps * copies * TEAM_SIZE
-    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, {'tuned (capcli-s settings)' if tuned is not None else 'defaults'}"
+    kind = "tuned (capcli-s settings)" if tuned is not None else "defaults"
+    return (f"SB3 {_version('stable_baselines3')} PPO MlpPolicy, {kind}"
             f", parameter sharing via SuperSuit {_version('supersuit')} agents-as-envs ({copies} envs x {TEAM_SIZE} "
             f"robots), n_steps {model.n_steps}, {model.n_epochs} epochs x {rollout // model.batch_size} minibatches "
             f"of {model.batch_size}, lr {model.learning_rate}, entropy {model.ent_coef}; decentralised critic "
