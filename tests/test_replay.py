@@ -118,16 +118,17 @@ def test_replay_errors_say_what_to_do(tmp_path: Path) -> None:
 
 
 def test_gif_takes_a_few_pngs_worth_of_time(tmp_path: Path) -> None:
-    """A 40-step GIF costs a handful of PNGs (the static scene is drawn once); redrawing every frame took ~30."""
+    """A 40-step GIF costs a handful of PNGs (the static scene is drawn once); redrawing every frame took ~30.
+    Counted in this process's CPU time, so that other test processes on the cores do not move the ratio."""
     run_dir = _hmt_run(tmp_path, True, length=40)
     replay_episode(run_dir, "new-robots", 0, tmp_path / "warm.png")  # fonts, caches
     png = []
     for k in range(3):
-        start = time.perf_counter()
+        start = time.process_time()
         replay_episode(run_dir, "new-robots", 0, tmp_path / f"one{k}.png")
-        png.append(time.perf_counter() - start)
-    start = time.perf_counter()
+        png.append(time.process_time() - start)
+    start = time.process_time()
     replay_episode(run_dir, "new-robots", 0, tmp_path / "ep.gif")
-    gif = time.perf_counter() - start
+    gif = time.process_time() - start
     assert Image.open(tmp_path / "ep.gif").n_frames == 41
     assert gif < 15 * sorted(png)[1], f"GIF {gif:.2f} s vs one PNG {sorted(png)[1]:.2f} s"
