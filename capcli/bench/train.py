@@ -180,13 +180,13 @@ def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = (
     when ``experiment=`` is named."""
     if updates < 1:
         raise UserError(f"--updates must be >= 1, got {updates}")
+    rest = [o for o in overrides if o.split("=")[0] not in ("env", "arch", "torch_threads")]
+    envs, archs = _named("env", overrides) or _experiment_env(rest), _named("arch", overrides) or list(ARCHS)
+    thread_counts = _thread_counts(_named("torch_threads", overrides)) or sorted({1, torch.get_num_threads()})
     rows = []
     if not json_lines:
         print(f"{'env':4} {'arch':10} {'B x T':>8} {'thr':>3} {'e2e sps':>9} {'rollout':>8} {'update':>7} "
               f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
-    rest = [o for o in overrides if o.split("=")[0] not in ("env", "arch", "torch_threads")]
-    envs, archs = _named("env", overrides) or _experiment_env(rest), _named("arch", overrides) or list(ARCHS)
-    thread_counts = _thread_counts(_named("torch_threads", overrides)) or sorted({1, torch.get_num_threads()})
     for n_threads, env, arch in [(n, e, a) for n in thread_counts for e in envs for a in archs]:
         row = bench_one(env, arch, updates, rest, threads=n_threads)  # the trainer applies torch_threads
         rows.append(row)
