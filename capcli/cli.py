@@ -359,39 +359,20 @@ def _swap_in(building: Path, target: Path) -> None:
 def report_calibrate(
     seeds: str = typer.Option("3", "--seeds", help="Seeds per arch, or a comma list (3,5,10)."),
     trials: int = typer.Option(200, "--trials", min=1, help="Simulated studies per claim and setting."),
-    effect: str = typer.Option("null", "--effect", help="null, margin or paper, or a comma list of them."),
+    effect: str = typer.Option("null", "--effect", help="null, boundary or paper, or a comma list of them."),
     claims: Optional[str] = typer.Option(None, "--claims", help="Only these claims, e.g. C2,C5 (default: all)."),
     summary: Optional[Path] = typer.Option(
-        None, "--summary", help="A report's summary.csv whose seed spread to simulate (default: the built-in one)."
+        None, "--summary", help="A report's run_scores.csv (or its report folder) whose runs to resample "
+        "(default: the converged reproduction's)."
     ),
+    draw: str = typer.Option("gaussian", "--draw", help="gaussian (each arch's run covariance) or resample "
+                             "(its runs' residual vectors)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object per claim and setting."),
 ) -> None:
     """Simulate the claims engine with a known truth and print its false and decided verdict rates."""
     import json
 
     from capcli.report import calibrate as cal
-    from capcli.report.claims import CLAIMS
 
-    seed_counts = _csv_ints(seeds, "--seeds")
-    if any(n < 2 for n in seed_counts):
-        raise UserError(f"--seeds must be at least 2 per arch (a permutation test needs 2), got {seeds!r}")
-    effects = [e.strip() for e in effect.split(",") if e.strip()]
-    bad = [e for e in effects if e not in cal.EFFECTS]
-    if bad or not effects:
-        raise UserError(f"--effect must be one of {', '.join(cal.EFFECTS)} (or a comma list), got {effect!r}")
-    keys = [k.strip().upper() for k in claims.split(",")] if claims else None
-    known = [c.key for c in CLAIMS]
-    if keys and any(k not in known for k in keys):
-        raise UserError(f"--claims must name claims among {', '.join(known)}, got {claims!r}")
-    if summary is not None and not summary.is_file():
-        raise UserError(f"--summary {summary} is not a file; pass a report's summary.csv")
-    try:
-        spread = cal.Spread.read(summary)
-    except (ValueError, OSError) as err:
-        raise UserError(f"--summary {summary}: {err}") from None
-    results = cal.calibrate(seed_counts, trials, effects, spread, keys)
-    if as_json:
-        for record in cal.as_records(results):
-            typer.echo(json.dumps(record))
-    else:
-        typer.echo(cal.render(results))
+    results = cal.run_command(_csv_ints(seeds, "--seeds"), trials, effect, claims, summary, draw)
+    typer.echo("\n".join(json.dumps(r) for r in cal.as_records(results)) if as_json else cal.render(results))

@@ -39,8 +39,8 @@ FLIPS = {
     "C2": lambda m: _set(m, "hmt", "new-teams", "id_mlp", **{"return": 4.0}),
     # C3: CA+CC(GNN) becomes the fastest on new robots.
     "C3": lambda m: _set(m, "hmt", "new-robots", "ca_cc_gnn", steps=30.0),
-    # C4: ID(MLP) becomes the fastest on large teams.
-    "C4": lambda m: _set(m, "hmt", "large-teams", "id_mlp", steps=20.0),
+    # C4: ID(MLP) becomes the fastest on large teams, and meets the quota every time.
+    "C4": lambda m: _set(m, "hmt", "large-teams", "id_mlp", steps=20.0, quota_met=1.0),
     # C5: CA(MLP) becomes the best on the training teams.
     "C5": lambda m: _set(m, "hsn", "train", "ca_mlp", **{"return": -3.0}),
     # C6: ID(GNN) beats every CA arch on new teams.
@@ -62,8 +62,9 @@ def test_verdict_flips_when_the_data_flips(key, paper_results):
 
 
 def test_comparable_fails_when_returns_differ_by_far_more_than_the_margin():
+    # 6 seeds: a "comparable" p(fails) is doubled for its two directions, and 12 x 2/252 (5 seeds) > 0.05
     means = _set(paper_like(), "hmt", "train", "ca_gnn", **{"return": 1.0})  # ID archs at 3.0
-    r = _verdicts(means)["C1"]
+    r = _verdicts(means, seeds=6)["C1"]
     bad = [c for c in r.checks if c.verdict == claims.FAILS]
     assert r.verdict == claims.FAILS
     assert {c.check.kind for c in bad} == {"comparable"} and {c.check.a for c in bad} == {"ca_gnn"}
@@ -89,14 +90,14 @@ def test_no_effect_is_inconclusive():
     means["hsn"]["new-robots"]["ca_gnn"]["return"] = means["hsn"]["new-robots"]["ca_cc_gnn"]["return"]
     r = _verdicts(means, seeds=5, **{**FAST, "seed_sd": 0.1}, envs=("hsn",))["C7"]
     first = r.checks[0]  # CA+CC(GNN) beats CA(GNN): the same distribution
-    assert first.verdict == claims.INCONCLUSIVE and first.value.low < 0.5 < first.value.high
+    assert first.verdict == claims.INCONCLUSIVE and first.p_holds > 0.05 and first.p_fails_holm > 0.05
     assert r.verdict == claims.INCONCLUSIVE and any(reason.startswith("not decided at 0.05: CA+CC(GNN) beats CA(GNN)")
                                                     for reason in r.reasons)
 
 
 def test_false_verdicts_under_no_effect_are_rare():
-    """3 vs 3 seeds of one distribution: the percentile CI alone would decide ~19% of the time;
-    with the permutation test as well, at most 5% per direction (10% both ways)."""
+    """3 vs 3 seeds of one distribution: the percentile CI alone would decide ~19% of the time; the
+    permutation test decides at most 5% per direction (10% both ways)."""
     rng = np.random.default_rng(1)
     lookup, reps = {}, 150
     claim = claims.Claim("X", "hsn", "train", (4,), "A beats B", ())
@@ -105,8 +106,8 @@ def test_false_verdicts_under_no_effect_are_rare():
     for _ in range(reps):
         lookup[("hsn", "train", 4, "ca_gnn", "return")] = rng.normal(size=3)
         lookup[("hsn", "train", 4, "ca_mlp", "return")] = rng.normal(size=3)
-        decided += claims.run_check(claim, check, lookup).verdict != claims.INCONCLUSIVE
-    assert decided / reps <= 0.12
+        decided += claims.decide(claim, [claims.run_check(claim, check, lookup)]).verdict != claims.INCONCLUSIVE
+    assert 0 < decided / reps <= 0.12  # 1/20 per direction: chance decides now and then, never often
 
 
 def test_claims_markdown_lists_rules_statistics_and_verdicts(paper_results):

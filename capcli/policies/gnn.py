@@ -34,6 +34,9 @@ class GNNActor(nn.Module):
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"unknown GNN aggregation {aggregation!r}; expected one of {list(AGGREGATIONS)}")
         self.aggregation = aggregation
+        self.message_degree: float | None = None
+        """Diagnostic, never trained with: rescale each robot's sum over its neighbours to that of a robot with
+        this many neighbours (the training degree, 3 on 4-robot teams); None = as trained."""
         self.extra, self.obs_dim, self.cap_dim, self.extra_in_encoder = extra, obs_dim, cap_dim, extra_in_encoder
         e_dim = extra_dim(extra, cap_dim)
         self.encoder = nn.Sequential(layer(obs_dim + (e_dim if extra_in_encoder else 0), hidden), nn.ReLU())
@@ -50,12 +53,15 @@ class GNNActor(nn.Module):
         """``x`` from ``inputs``, ``adjacency`` (B, N, N) bool or 0/1 float without self loops -> logits (B, N, 5)."""
         # The slice is a strided view: the matmul reads it in place, no copy.
         e = self.encoder(x if self.extra_in_encoder else x[..., : self.obs_dim])
+        weights = adjacency.to(e.dtype)
+        if self.message_degree is not None:
+            weights = weights * (self.message_degree / weights.sum(-1, keepdim=True).clamp(min=1.0))
         if self.aggregation == "reference":
-            h = self.phi(torch.bmm(adjacency.to(e.dtype), e))
+            h = self.phi(torch.bmm(weights, e))
         else:
             messages = self.phi(e)
             # Self term added explicitly: the env's adjacency has no self loops.
-            h = torch.relu(torch.bmm(adjacency.to(messages.dtype), messages) + messages)
+            h = torch.relu(torch.bmm(weights, messages) + messages)
         head_in = [e, h] if self.extra_in_encoder else [e, h, x[..., self.obs_dim :]]
         return self.head(torch.cat(head_in, dim=-1))
 

@@ -51,6 +51,8 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     scores = stats.seed_scores(data.episodes)
     summary = tables.study_order(stats.summarise(scores, stats.episode_spread(data.episodes)))
     tables.write_tables(data.episodes, summary, out, setups)
+    # every run's score per group and metric: what the claims test, and what `report calibrate --summary` resamples
+    atomic_write_text(out / "run_scores.csv", scores.to_csv(index=False))
     figs = figures.write_figures(data.episodes, data.curves, out)
     results = claims.evaluate_claims(scores)
     preliminary = {env: s.preliminary for env, s in setups.items()}

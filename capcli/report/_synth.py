@@ -19,6 +19,7 @@ from capcli.report.spec import ARCH_ORDER
 from capcli.study import CAP_DIMS, EPISODE_STEPS, TEAM_SIZES, applies
 
 HSN_STEPS = EPISODE_STEPS["hsn"]
+SIZE_CORRELATION = 0.8
 HMT_STEPS = EPISODE_STEPS["hmt"]
 
 # Mean return and steps (HMT) per env x split x arch, shaped so that every claim C1..C7 holds.
@@ -30,8 +31,10 @@ PAPER_LIKE: dict[str, dict[str, dict[str, dict[str, float]]]] = {
                       zip(ARCH_ORDER, (1.5, 1.6, 2.8, 2.5, 2.4), (70.0, 68.0, 40.0, 50.0, 55.0))},
         "new-robots": {a: {"return": r, "steps": s} for a, r, s in
                        zip(ARCH_ORDER, (1.0, 1.0, 2.6, 2.5, 2.0), (80.0, 80.0, 45.0, 48.0, 60.0))},
-        "large-teams": {a: {"return": r, "steps": s} for a, r, s in
-                        zip(ARCH_ORDER, (1.0, 1.2, 3.0, 2.8, 2.5), (60.0, 58.0, 30.0, 33.0, 36.0))},
+        # quota_met: the share of episodes that meet the quota (the others run to the step limit)
+        "large-teams": {a: {"return": r, "steps": s, "quota_met": q} for a, r, s, q in
+                        zip(ARCH_ORDER, (1.0, 1.2, 3.0, 2.8, 2.5), (60.0, 58.0, 30.0, 33.0, 36.0),
+                            (0.6, 0.6, 0.9, 0.85, 0.8))},
     },
     "hsn": {
         "train": {a: {"return": r} for a, r in zip(ARCH_ORDER, (-5.0, -4.75, -8.0, -5.0, -4.75))},
@@ -61,9 +64,12 @@ def synth_episodes(
     rng = np.random.default_rng([seed, ARCH_ORDER.index(arch) if arch in ARCH_ORDER else 9, len(split), len(env)])
     n = teams * episodes
     frames = []
+    # A run scores every size: its offset is mostly shared across sizes (correlation SIZE_CORRELATION), as in
+    # the converged runs (0.76-0.99), so that the tests see the dependence that the claims engine must handle.
+    shared = rng.normal(0.0, seed_sd, 2)
     for size in sizes:
         team_index = np.repeat(np.arange(teams), episodes)
-        offset = rng.normal(0.0, seed_sd, 2)
+        offset = np.sqrt(SIZE_CORRELATION) * shared + np.sqrt(1 - SIZE_CORRELATION) * rng.normal(0.0, seed_sd, 2)
         ret = means["return"] * (1 + np.sign(means["return"]) * offset[0]) + rng.normal(0, episode_sd, n)
         row = {
             "split": split, "team_index": team_index, "team_size": size,
@@ -74,6 +80,9 @@ def synth_episodes(
         if env == "hmt":
             steps = np.clip(np.round(means["steps"] * (1 + offset[1]) + rng.normal(0, 5.0, n)), 5, HMT_STEPS)
             met = steps < HMT_STEPS
+            if "quota_met" in means:  # episodes that miss the quota run to the step limit
+                met &= rng.random(n) < np.clip(means["quota_met"] * (1 + offset[0]), 0.0, 1.0)
+                steps = np.where(met, steps, HMT_STEPS)
             t = np.arange(HMT_STEPS)[None, :]
             # linear delivery until done; 6 decimals, as evaluate stores them
             frac_left = np.round(np.clip(1 - (t + 1) / steps[:, None], 0, 1), 6)
@@ -216,3 +225,25 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def run_scores(seeds: int, correlation: float, sd: float = 1.0, means: dict | None = None,
+               archs=ARCH_ORDER, rng_seed: int = 0) -> pd.DataFrame:
+    """A run-scores table (``report``'s run_scores.csv) with a known dependence: each run's scores at every
+    split and team size of an env share a normal offset with ``correlation`` between any two of them, of
+    spread ``sd``, around ``means`` (PAPER_LIKE's shape; every arch at 0 when None: no effect)."""
+    rng = np.random.default_rng(rng_seed)
+    rows = []
+    for env, splits in PAPER_LIKE.items():
+        for arch in archs:
+            coords = [(split, size, metric) for split in splits if applies(env, split, arch)
+                      for size in TEAM_SIZES[split] for metric in (("return", "steps", "quota_met")
+                                                                   if env == "hmt" else ("return",))]
+            for seed in range(seeds):
+                shared = rng.standard_normal()
+                for split, size, metric in coords:
+                    mu = means[env][split][arch].get(metric, 0.0) if means else 0.0
+                    z = np.sqrt(correlation) * shared + np.sqrt(1 - correlation) * rng.standard_normal()
+                    rows.append({"env": env, "split": split, "team_size": size, "arch": arch, "seed": seed,
+                                 "metric": metric, "value": mu + sd * z})
+    return pd.DataFrame(rows)

@@ -22,17 +22,41 @@ class Check(NamedTuple):
     metric: str
     a: str
     b: str
+    sizes: tuple[int, ...] = ()
+    """The team sizes this check pools; () = all of its claim's."""
 
     def describe(self) -> str:
         m = METRIC_BY_COLUMN[self.metric].label
         a, b = arch_label(self.a), arch_label(self.b)
+        at = f" at size {', '.join(map(str, self.sizes))}" if self.sizes else ""
         if self.kind == "better":
             word = "higher" if METRIC_BY_COLUMN[self.metric].higher_is_better else "lower"
-            return f"{a} beats {b} on {m} ({word} is better)"
+            return f"{a} beats {b} on {m}{at} ({word} is better)"
         if self.kind == "comparable":
-            return f"{a} comparable to {b} on {m}"
+            return f"{a} comparable to {b} on {m}{at}"
         more = "less" if METRIC_BY_COLUMN[self.metric].higher_is_better else "more"
-        return f"{a} needs no {more} {m} than {b}"
+        return f"{a} needs no {more} {m} than {b}{at}"
+
+
+class Margin(NamedTuple):
+    """The margin of a "comparable" or "no more than" check, in the metric's own units, fixed before the data."""
+
+    value: float
+    reason: str
+
+
+MARGINS: dict[tuple[str, str], Margin] = {
+    ("hmt", "steps"): Margin(5.0, "5 steps, 5% of HMT's 100-step episode: the horizon is the metric's scale, "
+                                  "and the paper reads steps as task efficiency (tex:207)"),
+    ("hmt", "return"): Margin(0.5, "half a unit of material: under the per_unit rules each unit of quota pays "
+                                   "1.0 at most once (0.25 pickup + 0.75 dropoff), so 0.5 is less than one unit "
+                                   "delivered more or less"),
+    ("hsn", "return"): Margin(10.0, "10 return points at team size 4, about 3% of an untrained policy's return "
+                                    "there (-350 at the first update of every converged run): the paper's "
+                                    "'comparable' curves (tex:279) end within a band of about that width"),
+}
+"""Fixed in issue 22 from the metrics' scales, before seeds 3 and 4 of the converged study were trained; not a
+share of the observed mean, which would move with the data and with where a reward's zero is."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +69,14 @@ class Claim:
     checks: tuple[Check, ...]
     source: str = ""
     """The paper's words this claim tests, with their line in ``capcomm_corl2023.tex``."""
+    reading: str = ""
+    """One line: where capcli's reading is weaker or stronger than the paper's words, or what it leaves untested."""
+
+    def sizes_of(self, check: Check) -> tuple[int, ...]:
+        return check.sizes or self.sizes
+
+    def margin(self, metric: str) -> Margin | None:
+        return MARGINS.get((self.env, metric))
 
 
 PAPER = "capcomm_corl2023.tex"
@@ -52,8 +84,7 @@ SOURCES = {
     "C1": f"{PAPER}:195 (Fig. 3 caption): \"capability-aware policies performed comparably to ID-based "
           "policies in terms of both average return [...] and task-specific metrics\"; the abstract (:71): "
           "\"comparable performance on the training set\". The text (:207) says more: \"capability-based "
-          "policies took fewer steps per episode [...] to achieve comparable rewards\". capcli tests the "
-          "caption's and the abstract's reading (no more steps, comparable return), the weaker of the two.",
+          "policies took fewer steps per episode [...] to achieve comparable rewards\".",
     "C2": f"{PAPER}:212: \"all capability-aware methods outperformed ID-based methods in return and "
           "task-specific metrics [...] CA(MLP) resulted in fewer steps per episode (lowest mean and variance) "
           "across all team sizes, and outperformed both the other capability-based and communication-enabled "
@@ -76,8 +107,13 @@ SOURCES = {
 }
 
 
-def _pairs(kind: str, metric: str, winners, losers) -> list[Check]:
-    return [Check(kind, metric, a, b) for a in winners for b in losers if a != b]
+def _pairs(kind: str, metric: str, winners, losers, sizes: tuple[int, ...] = ()) -> list[Check]:
+    return [Check(kind, metric, a, b, sizes) for a in winners for b in losers if a != b]
+
+
+def _each_size(checks: list[Check], sizes: tuple[int, ...]) -> list[Check]:
+    """Each check once per team size: "at every size" as an intersection over sizes, not a pooled mean."""
+    return [c._replace(sizes=(s,)) for c in checks for s in sizes]
 
 
 def _unique(checks: list[Check]) -> tuple[Check, ...]:
@@ -100,12 +136,13 @@ CLAIMS: tuple[Claim, ...] = (
         "hmt",
         "new-teams",
         (3, 4, 5),
-        "HMT, new teams (3, 4, 5): CA archs beat ID archs on return and steps; CA(MLP) takes the fewest steps.",
-        _unique(
+        "HMT, new teams (3, 4, 5): CA archs beat ID archs on return and steps; CA(MLP) takes the fewest steps; "
+        "at each team size.",
+        _unique(_each_size(
             _pairs("better", "return", CA_ARCHS, ID_ARCHS)
             + _pairs("better", "steps", CA_ARCHS, ID_ARCHS)
-            + _pairs("better", "steps", ("ca_mlp",), ID_ARCHS + CA_ARCHS)
-        ),
+            + _pairs("better", "steps", ("ca_mlp",), ID_ARCHS + CA_ARCHS), (3, 4, 5)
+        )),
     ),
     Claim(
         "C3",
@@ -120,8 +157,10 @@ CLAIMS: tuple[Claim, ...] = (
         "hmt",
         "large-teams",
         (8, 10, 15),
-        "HMT, large teams (8, 10, 15): CA archs beat ID archs on steps; CA(MLP) and CA(GNN) beat CA+CC(GNN).",
-        _unique(_pairs("better", "steps", CA_ARCHS, ID_ARCHS)
+        "HMT, large teams (8, 10, 15): CA archs beat ID archs on quota met and steps; CA(MLP) and CA(GNN) beat "
+        "CA+CC(GNN) on both.",
+        _unique(_pairs("better", "quota_met", CA_ARCHS, ID_ARCHS) + _pairs("better", "steps", CA_ARCHS, ID_ARCHS)
+                + _pairs("better", "quota_met", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",))
                 + _pairs("better", "steps", ("ca_mlp", "ca_gnn"), ("ca_cc_gnn",))),
     ),
     Claim(
@@ -158,4 +197,19 @@ CLAIMS: tuple[Claim, ...] = (
     ),
 )
 
-CLAIMS = tuple(replace(c, source=SOURCES[c.key]) for c in CLAIMS)
+READINGS = {
+    "C1": "weaker than the text (:207, \"fewer steps\"): no more steps than ID, within 5 steps, and a return "
+          "within 0.5; one size (4), the training teams'.",
+    "C2": "as the text: each check at each of sizes 3, 4 and 5 (\"across all team sizes\"); the \"lowest "
+          "variance\" of CA(MLP)'s steps is not tested.",
+    "C3": "pooled over sizes 3-5 (the caption's \"average number of steps\"); not at each size.",
+    "C4": "both parts of \"meeting the total material quota with a minimal number of steps\" (tex:540): quota "
+          "met and steps, pooled over sizes 8, 10 and 15; the second sentence's \"for this task\" read as both "
+          "metrics too.",
+    "C5": "\"marginally better\" read as better on return and also comparable (within 10 points), so it is "
+          "stronger than \"similar\"; the overlap and connectivity metrics are not tested.",
+    "C6": "\"consistently\" read as pooled over sizes 3-5, not at each size; return only (the caption's words).",
+    "C7": "pooled over sizes 3-5, not at each size; return only.",
+}
+
+CLAIMS = tuple(replace(c, source=SOURCES[c.key], reading=READINGS[c.key]) for c in CLAIMS)

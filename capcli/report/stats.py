@@ -3,8 +3,8 @@
 Every statistic starts from *seed scores*: the mean of a metric over one seed's episodes in a
 group (env x split x team size x arch). Across seeds: mean, std, IQM and a 95% percentile
 bootstrap CI (``scipy.stats.bootstrap``, fixed seed). The comparisons used by the claims follow
-rliable (Agarwal et al., 2021): probability of improvement and difference of IQMs, with a
-bootstrap over seeds that resamples each arch and team size independently (stratified).
+rliable (Agarwal et al., 2021): probability of improvement and difference of IQMs. Their tests and
+bootstraps move whole runs: a run scores every team size, so its sizes are not independent draws.
 """
 
 from __future__ import annotations
@@ -211,13 +211,25 @@ def step_curves(matrix: np.ndarray, keys: pd.DataFrame, scale: float = 1.0) -> d
 
 
 # --- comparisons (claims) ---------------------------------------------------------------------
+#
+# The run is the unit of replication: every team size, split and metric of a check is scored by the same
+# trained runs, so their scores are correlated across sizes. Each comparison below takes one matrix per arch,
+# (runs x tasks), rows aligned by seed, and every resampling moves whole rows: a permutation relabels whole
+# runs and applies the same relabelling to every task; a bootstrap draws whole runs.
+
+Runs = np.ndarray
+"""(runs, tasks): one row per run (seed), one column per team size (or other task) that a check pools."""
 
 
-def _prob_greater(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """P(X > Y) + 0.5 P(X = Y) over all pairs of the last axes (Mann-Whitney U / (n m))."""
-    gt = (x[..., :, None] > y[..., None, :]).mean(axis=(-2, -1))
-    eq = (x[..., :, None] == y[..., None, :]).mean(axis=(-2, -1))
-    return gt + 0.5 * eq
+def as_runs(scores) -> Runs:
+    """A run matrix from a matrix, one run's 1-D vector of seeds (one task), or a list of per-task seed arrays
+    whose positions are the same runs (``claims.run_matrix`` aligns them by seed)."""
+    if isinstance(scores, np.ndarray):
+        return scores.astype(float)[:, None] if scores.ndim == 1 else scores.astype(float)
+    columns = [np.asarray(x, float) for x in scores]
+    if len({len(c) for c in columns}) > 1:
+        raise ValueError("per-task seed arrays of different lengths: align them by seed first")
+    return np.column_stack(columns)
 
 
 class Comparison(NamedTuple):
@@ -226,72 +238,75 @@ class Comparison(NamedTuple):
     high: float
 
 
-def probability_of_improvement(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> Comparison:
-    """rliable's P(X > Y): mean over tasks (team sizes) of P(seed score of X > that of Y).
+def _run_bootstrap(x: Runs, y: Runs, statistic) -> tuple[float, float]:
+    """Percentile CI of ``statistic(xb, yb)`` over resamples of whole runs, each arch on its own.
 
-    ``xs[t]``, ``ys[t]``: seed scores of task t, oriented so that larger is better.
+    ``statistic`` takes (resamples, runs, tasks) arrays and returns (resamples,). NaN with under 2 runs a side.
     """
-    tasks = len(xs)
-
-    def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        total = np.zeros(())  # an array from the start (sum()'s 0 + x is the same number, but an int to a checker)
-        for t in range(tasks):
-            total = total + _prob_greater(samples[t], samples[tasks + t])
-        return total / tasks
-
-    estimate = float(statistic(*xs, *ys))
-    low, high = bootstrap_ci([*xs, *ys], statistic)
-    return Comparison(estimate, low, high)
+    if len(x) < 2 or len(y) < 2:
+        return float("nan"), float("nan")
+    rng = _rng()
+    xb = x[rng.integers(0, len(x), (N_RESAMPLES, len(x)))]
+    yb = y[rng.integers(0, len(y), (N_RESAMPLES, len(y)))]
+    values = statistic(xb, yb)
+    tail = 100 * (1 - CONFIDENCE) / 2
+    return float(np.percentile(values, tail)), float(np.percentile(values, 100 - tail))
 
 
-def iqm_difference(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> Comparison:
-    """IQM(X) - IQM(Y) of the seed scores pooled over tasks, with a stratified bootstrap CI."""
-    tasks = len(xs)
-
-    def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        x = np.concatenate(samples[:tasks], axis=-1)
-        y = np.concatenate(samples[tasks:], axis=-1)
-        return iqm(x) - iqm(y)
-
-    estimate = float(statistic(*xs, *ys))
-    low, high = bootstrap_ci([*xs, *ys], statistic)
-    return Comparison(estimate, low, high)
+def _prob_runs(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """rliable's P(X > Y) per task, averaged over tasks; x (..., na, T), y (..., nb, T)."""
+    gt = (x[..., :, None, :] > y[..., None, :, :]).mean(axis=(-3, -2))
+    eq = (x[..., :, None, :] == y[..., None, :, :]).mean(axis=(-3, -2))
+    return (gt + 0.5 * eq).mean(axis=-1)
 
 
-def mean_difference(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> Comparison:
-    """Mean over tasks of mean(X) - mean(Y) of the seed scores, with a stratified bootstrap CI.
-
-    The statistic of the "comparable" and "no more than" checks: its permutation test by shift
-    (``shifted_pvalues``) tests the same quantity that the CI shows.
-    """
-    tasks = len(xs)
-
-    def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        return np.asarray(sum(np.mean(samples[t], axis=-1) - np.mean(samples[tasks + t], axis=-1)
-                              for t in range(tasks)) / tasks)
-
-    estimate = float(statistic(*xs, *ys))
-    low, high = bootstrap_ci([*xs, *ys], statistic)
-    return Comparison(estimate, low, high)
+def _mean_runs(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return x.mean(axis=(-2, -1)) - y.mean(axis=(-2, -1))
 
 
-EXACT_LIMIT = 200_000  # labelings enumerated exactly up to this many; sampled beyond
+def probability_of_improvement(xs, ys) -> Comparison:
+    """rliable's P(X > Y): mean over tasks (team sizes) of P(run score of X > that of Y), larger is better,
+    with a bootstrap CI over whole runs."""
+    x, y = as_runs(xs), as_runs(ys)
+    return Comparison(float(_prob_runs(x, y)), *_run_bootstrap(x, y, _prob_runs))
+
+
+def iqm_difference(xs, ys) -> Comparison:
+    """IQM(X) - IQM(Y) of the run scores pooled over tasks, with a bootstrap CI over whole runs."""
+    x, y = as_runs(xs), as_runs(ys)
+
+    def statistic(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return iqm(a.reshape(*a.shape[:-2], -1)) - iqm(b.reshape(*b.shape[:-2], -1))
+
+    return Comparison(float(statistic(x, y)), *_run_bootstrap(x, y, statistic))
+
+
+def mean_difference(xs, ys) -> Comparison:
+    """Mean over tasks of mean(X) - mean(Y), with a bootstrap CI over whole runs: the quantity that the
+    "comparable" and "no more than" checks test."""
+    x, y = as_runs(xs), as_runs(ys)
+    return Comparison(float(_mean_runs(x, y)), *_run_bootstrap(x, y, _mean_runs))
+
+
+EXACT_LIMIT = 5_000  # relabellings of whole runs enumerated exactly up to this many (252 at 5 vs 5); sampled beyond
 N_PERMUTATIONS = 20_000
 _TIE = 1e-9  # relative tolerance for "at least as extreme": float noise in a sum is not evidence
+STATISTICS = ("prob", "mean", "welch")
 
 
 @functools.lru_cache(maxsize=64)
-def _relabellings(total: int, n: int) -> np.ndarray:
-    """Every labelling of ``n`` of ``total`` seeds as A, or a fixed random sample of them, as
-    0/1 masks (labellings x total).
+def _relabellings(total: int, n: int) -> tuple[np.ndarray, bool]:
+    """Every labelling of ``n`` of ``total`` runs as A, or a fixed random sample of them, as 0/1 masks
+    (labellings x total), and whether the set is exact (it then holds the observed labelling).
 
-    A fixed sample (seeded) is as valid as a fresh one for every test, and cached it makes a
-    calibration of thousands of tests cheap.
+    A fixed sample (seeded) is as valid as a fresh one for every test, and cached it makes a calibration of
+    thousands of tests cheap.
     """
     from itertools import combinations
     from math import comb
 
-    if comb(total, n) <= 5_000:
+    exact = comb(total, n) <= EXACT_LIMIT
+    if exact:
         picks = np.array(list(combinations(range(total), n)))
         mask = np.zeros((len(picks), total), bool)
         np.put_along_axis(mask, picks, True, axis=1)
@@ -299,65 +314,111 @@ def _relabellings(total: int, n: int) -> np.ndarray:
         mask = _rng().permuted(np.tile(np.arange(total) < n, (N_PERMUTATIONS, 1)), axis=1)
     mask = mask.astype(float)
     mask.setflags(write=False)
-    return mask
+    return mask, exact
 
 
-def _task_null(x: np.ndarray, y: np.ndarray, statistic: str) -> np.ndarray:
-    """The statistic of every relabelling of one task's pooled seed scores (or a random sample)."""
-    pooled, n = np.concatenate([x, y]), len(x)
-    m = len(pooled) - n
-    mask = _relabellings(len(pooled), n)
+def smallest_pvalue(na: int, nb: int) -> float:
+    """The smallest one-sided p-value that a permutation test of whole runs can give at ``na`` vs ``nb`` runs:
+    1 / C(na + nb, na) (exact), or 1 / (B + 1) when the relabellings are sampled."""
+    from math import comb
+
+    total = comb(na + nb, na)
+    return 1.0 / total if total <= EXACT_LIMIT else 1.0 / (N_PERMUTATIONS + 1)
+
+
+def _null_statistics(pooled: np.ndarray, na: int, statistic: str) -> np.ndarray:
+    """The statistic under every relabelling (row of the mask) of the pooled runs (N, T)."""
+    mask, _ = _relabellings(len(pooled), na)
+    nb = len(pooled) - na
+    if statistic == "prob":
+        # P(A > B) + 0.5 P(A = B) is Mann-Whitney's U / (na nb), and U is A's rank sum (midranks for ties) less
+        # na (na + 1) / 2: one product per relabelling and task instead of na x nb comparisons.
+        ranks = stats.rankdata(pooled, axis=0)
+        return ((mask @ ranks - na * (na + 1) / 2) / (na * nb)).mean(axis=1)
     if statistic == "mean":
         a_sum = mask @ pooled
-        return a_sum / n - (pooled.sum() - a_sum) / m
-    # P(A > B) + 0.5 P(A = B) is Mann-Whitney's U / (n m), and U is A's rank sum (midranks for
-    # ties) less n (n + 1) / 2: one product per relabelling instead of n x m comparisons.
-    ranks = stats.rankdata(pooled)
-    return (mask @ ranks - n * (n + 1) / 2) / (n * m)
+        return (a_sum / na - (pooled.sum(axis=0) - a_sum) / nb).mean(axis=1)
+    # Welch's t of the runs' means over tasks: studentised, so its permutation test keeps its level when the
+    # two archs' spreads differ (Janssen 1997; Chung and Romano 2013), where the plain difference does not.
+    run = pooled.mean(axis=1)
+    a_sum, a_sq = mask @ run, mask @ run**2
+    b_sum, b_sq = run.sum() - a_sum, (run**2).sum() - a_sq
+    var_a = np.maximum(a_sq - a_sum**2 / na, 0.0) / max(na - 1, 1)
+    var_b = np.maximum(b_sq - b_sum**2 / nb, 0.0) / max(nb - 1, 1)
+    diff = a_sum / na - b_sum / nb
+    floor = 1e-12 * max(1.0, float(np.abs(run).max()))  # all runs equal: a zero difference is t = 0, not NaN
+    return diff / np.sqrt(var_a / na + var_b / nb + floor**2)
 
 
-def _combined_null(nulls: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
-    """The mean over tasks of independent relabellings per task: exact while cheap, else sampled."""
-    if np.prod([float(len(n)) for n in nulls]) <= EXACT_LIMIT:
-        total = np.zeros(1)
-        for n in nulls:  # every combination of the tasks' relabellings
-            total = (total[:, None] + n[None, :]).ravel()
-    else:
-        total = np.zeros(N_PERMUTATIONS)
-        for n in nulls:  # in this order: the same draws as ever
-            total = total + rng.choice(n, N_PERMUTATIONS)
-    return total / len(nulls)
+def _observed(x: Runs, y: Runs, statistic: str) -> float:
+    if statistic == "prob":
+        return float(_prob_runs(x, y))
+    if statistic == "mean":
+        return float(_mean_runs(x, y))
+    run_x, run_y = x.mean(axis=1), y.mean(axis=1)
+    var = run_x.var(ddof=1) / len(run_x) + run_y.var(ddof=1) / len(run_y)
+    floor = 1e-12 * max(1.0, float(np.abs(np.concatenate([run_x, run_y])).max()))
+    return float((run_x.mean() - run_y.mean()) / np.sqrt(var + floor**2))
 
 
-def permutation_pvalues(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray],
-                        statistic: str = "prob") -> tuple[float, float]:
-    """One-sided p-values (A above B, A below B) of a stratified permutation test.
+def permutation_pvalues(xs, ys, statistic: str = "prob") -> tuple[float, float]:
+    """One-sided p-values (A above B, A below B) of a permutation test that relabels whole runs.
 
-    Seeds are relabelled within each task (team size). ``statistic``: ``"prob"``, P(A > B)
-    averaged over tasks (as in ``probability_of_improvement``), or ``"mean"``, the mean over
-    tasks of mean(A) - mean(B). Exact (every relabelling) while that is cheap, Monte Carlo
-    otherwise. 3 vs 3 seeds all in one order is the smallest p possible at one task, 1/20.
+    ``xs``, ``ys``: run matrices (runs x tasks) or per-task seed arrays aligned by run (``as_runs``). One
+    relabelling moves a run with all its tasks. ``statistic``: ``"prob"``, P(A > B) averaged over tasks;
+    ``"mean"``, the mean over tasks of mean(A) - mean(B); ``"welch"``, Welch's t of the runs' means over tasks.
+    Exact (every relabelling) up to ``EXACT_LIMIT`` of them, else ``N_PERMUTATIONS`` sampled ones with
+    p = (b + 1) / (B + 1), never 0. At n vs n runs the smallest p is 1 / C(2n, n): 0.05 at 3, 1/252 at 5.
     """
-    rng = _rng()
-    xs = [np.asarray(x, float) for x in xs]
-    ys = [np.asarray(y, float) for y in ys]
-    per_task = _prob_greater if statistic == "prob" else (lambda x, y: np.mean(x) - np.mean(y))
-    observed = float(np.mean([per_task(x, y) for x, y in zip(xs, ys)]))
-    null = _combined_null([_task_null(x, y, statistic) for x, y in zip(xs, ys)], rng)
+    if statistic not in STATISTICS:
+        raise ValueError(f"statistic must be one of {STATISTICS}, got {statistic!r}")
+    x, y = as_runs(xs), as_runs(ys)
+    observed = _observed(x, y, statistic)
+    null = _null_statistics(np.vstack([x, y]), len(x), statistic)
     tol = _TIE * max(1.0, abs(observed))
-    return float(np.mean(null >= observed - tol)), float(np.mean(null <= observed + tol))
+    above, below = np.sum(null >= observed - tol), np.sum(null <= observed + tol)
+    if _relabellings(len(x) + len(y), len(x))[1]:  # exact: the observed labelling is one of them
+        return float(above / len(null)), float(below / len(null))
+    return float((above + 1) / (len(null) + 1)), float((below + 1) / (len(null) + 1))
 
 
-def permutation_pvalue(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]) -> float:
-    """One-sided p-value of "A beats B" (P(A > B), stratified permutation test)."""
+def permutation_pvalue(xs, ys) -> float:
+    """One-sided p-value of "A beats B" (P(A > B), whole runs relabelled)."""
     return permutation_pvalues(xs, ys)[0]
 
 
-def shifted_pvalues(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], shift: float) -> tuple[float, float]:
-    """p-values of "mean(A) - mean(B) > shift" and of "< shift": a permutation test of A - shift
-    against B (under a location shift, A - shift and B are exchangeable when the difference is
-    exactly ``shift``, the boundary of both one-sided nulls)."""
-    return permutation_pvalues([np.asarray(x, float) - shift for x in xs], ys, statistic="mean")
+def welch_pvalues(xs, ys) -> tuple[float, float]:
+    """One-sided p-values (A above B, A below B) of Welch's t-test on the runs' means over tasks (Welch-
+    Satterthwaite degrees of freedom). NaN where both archs' runs are all equal (no spread to test against)."""
+    x, y = as_runs(xs).mean(axis=1), as_runs(ys).mean(axis=1)
+    if len(x) < 2 or len(y) < 2 or (np.ptp(x) == 0 and np.ptp(y) == 0):
+        return float("nan"), float("nan")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # one arch without spread: Welch's t is still defined by the other's
+        greater = stats.ttest_ind(x, y, equal_var=False, alternative="greater").pvalue
+    return float(greater), float(1.0 - greater)
+
+
+def run_pvalues(xs, ys, shift: float = 0.0) -> tuple[float, float]:
+    """The claims' test: one-sided p-values of "A - shift above B" and "below B", each the larger of the
+    whole-run permutation test of P(A > B) (``permutation_pvalues``) and Welch's t-test on the runs' means.
+
+    Rejecting only where both reject keeps the level of each: the permutation test is exact for
+    exchangeable runs, but with 3-5 runs it rejects too often when two archs' spreads differ (0.087 at a 36x
+    ratio and 3 runs); Welch's t keeps its level there (0.044-0.056), and the permutation test guards it
+    against the runs' departures from normality. Measured: ``capcli report calibrate``; docs/results/converged/
+    calibration.md. Its p is never below the permutation test's 1 / C(na + nb, na).
+    """
+    x, y = as_runs(xs) - shift, as_runs(ys)
+    perm = permutation_pvalues(x, y, "prob")
+    welch = welch_pvalues(x, y)
+    return tuple(max(p, w) if np.isfinite(w) else p for p, w in zip(perm, welch))  # type: ignore[return-value]
+
+
+def shifted_pvalues(xs, ys, shift: float) -> tuple[float, float]:
+    """p-values of "mean(A) - mean(B) > shift" and of "< shift" (``run_pvalues`` of A - shift against B: at
+    the boundary the two are alike)."""
+    return run_pvalues(xs, ys, shift)
 
 
 def holm(pvalues: Sequence[float]) -> list[float]:
