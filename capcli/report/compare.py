@@ -147,10 +147,18 @@ def tested_metrics(scores: pd.DataFrame, names: Sequence[str]) -> tuple[str, ...
     return tuple(names) or tuple(have)
 
 
+def _runs(part: pd.DataFrame, group: str, sizes: list) -> np.ndarray:
+    """(runs, sizes) of one group's seed scores, aligned by seed: a run is the unit of every test."""
+    from capcli.report.claims import run_matrix
+
+    rows = part[part["arch"] == group]
+    return run_matrix([rows.loc[rows["team_size"] == s].set_index("seed")["value"].astype(float) for s in sizes])
+
+
 def comparisons(scores: pd.DataFrame, groups: Groups, metrics: Sequence[str] | None = None) -> pd.DataFrame:
     """Every pair of groups (of one architecture unless ``arch`` is compared) per env, split and metric:
     mean of each, P(A better than B) with its CI, the permutation p-values both ways and Holm's correction."""
-    from capcli.report.stats import permutation_pvalues, probability_of_improvement
+    from capcli.report.stats import probability_of_improvement, run_pvalues
 
     by_arch = "arch" in groups.keys or "arch.name" in groups.keys
     rows = []
@@ -164,18 +172,15 @@ def comparisons(scores: pd.DataFrame, groups: Groups, metrics: Sequence[str] | N
         for a, b in (pair for family in families for pair in itertools.combinations(family, 2)):
             sizes = sorted(set(part.loc[part["arch"] == a, "team_size"])
                            & set(part.loc[part["arch"] == b, "team_size"]))
-            xs = [part.loc[(part["arch"] == a) & (part["team_size"] == s), "value"].to_numpy(float) for s in sizes]
-            ys = [part.loc[(part["arch"] == b) & (part["team_size"] == s), "value"].to_numpy(float) for s in sizes]
-            if not sizes or min(len(x) for x in xs + ys) < 2:
+            x, y = (_runs(part, a, sizes), _runs(part, b, sizes)) if sizes else (np.zeros((0, 0)),) * 2
+            if min(len(x), len(y)) < 2:
                 continue  # one seed a side: no test
             sign = 1.0 if higher else -1.0
-            prob = probability_of_improvement([sign * x for x in xs], [sign * y for y in ys])
-            p_a, p_b = permutation_pvalues([sign * x for x in xs], [sign * y for y in ys])
+            prob = probability_of_improvement(sign * x, sign * y)
+            p_a, p_b = run_pvalues(sign * x, sign * y)
             rows.append({"env": env, "split": split, "metric": metric, "a": a, "b": b,
-                         "sizes": ",".join(map(str, sizes)), "seeds_a": min(map(len, xs)),
-                         "seeds_b": min(map(len, ys)),
-                         "mean_a": float(np.mean([x.mean() for x in xs])),
-                         "mean_b": float(np.mean([y.mean() for y in ys])),
+                         "sizes": ",".join(map(str, sizes)), "seeds_a": len(x), "seeds_b": len(y),
+                         "mean_a": float(x.mean()), "mean_b": float(y.mean()),
                          "p_improvement": prob.estimate, "p_improvement_low": prob.low,
                          "p_improvement_high": prob.high, "p_a_better": p_a, "p_b_better": p_b})
     table = pd.DataFrame(rows)
@@ -189,9 +194,18 @@ def comparisons(scores: pd.DataFrame, groups: Groups, metrics: Sequence[str] | N
     # two one-sided tests per pair, both in the family: a "better" either way keeps its 5%
     both = holm(list(table["p_a_better"]) + list(table["p_b_better"]))
     table["p_a_better_holm"], table["p_b_better_holm"] = both[: len(table)], both[len(table):]
-    table["verdict"] = [f"{a} better" if pa <= ALPHA else f"{b} better" if pb <= ALPHA else "no difference shown"
-                        for a, b, pa, pb in zip(table["a"], table["b"], table["p_a_better_holm"],
-                                                table["p_b_better_holm"])]
+    from capcli.report.stats import smallest_pvalue
+
+    # Holm's smallest adjusted p is the family's size times a pair's smallest p: above alpha, that pair can only
+    # be described, never decided, and says so
+    tests = 2 * len(table)
+    floor = [tests * smallest_pvalue(na, nb) for na, nb in zip(table["seeds_a"], table["seeds_b"])]
+    table["verdict"] = [f"{a} better" if pa <= ALPHA else f"{b} better" if pb <= ALPHA
+                        else f"descriptive: {na} vs {nb} seeds cannot pass Holm over {tests} tests" if low > ALPHA
+                        else "no difference shown"
+                        for a, b, pa, pb, na, nb, low in zip(table["a"], table["b"], table["p_a_better_holm"],
+                                                             table["p_b_better_holm"], table["seeds_a"],
+                                                             table["seeds_b"], floor)]
     return table
 
 
@@ -293,12 +307,14 @@ def write_report(data, keys: Sequence[str], out: Path, seconds_so_far: float,
         "## Which setting is better", "",
         f"For every pair of settings, per env, split and metric: the mean over seeds of each (seed score = mean "
         f"over a seed's episodes, averaged over team sizes), the probability that a seed of A scores better than "
-        f"a seed of B (1 = always, 0.5 = no difference; rliable's probability of improvement, stratified by team "
-        f"size, 95% bootstrap CI), and the one-sided stratified permutation tests of A better and of B better. "
+        f"a seed of B (1 = always, 0.5 = no difference; rliable's probability of improvement, 95% bootstrap CI of "
+        f"whole runs), and the one-sided tests of A better and of B better, each the larger p of a permutation "
+        f"test that relabels whole runs (every team size of a run together) and Welch's t on the runs' means. "
         f"A verdict says \"better\" only when Holm's correction over all {2 * len(table)} tests of this report "
-        f"leaves p <= {ALPHA}; \"no difference shown\" is not evidence of no difference. With 3 seeds a side the "
-        "smallest p at one team size is 0.05, so one size alone cannot pass Holm: compare over several sizes "
-        "or with more seeds. Files: [comparisons.csv](comparisons.csv), "
+        f"leaves p <= {ALPHA}; \"no difference shown\" is not evidence of no difference. The smallest p is "
+        "1 / C(na + nb, na) however many team sizes are pooled (0.05 at 3 vs 3 seeds, 1/252 at 5 vs 5), so a "
+        "pair whose Holm-corrected p cannot reach it is marked *descriptive*: train more seeds, or test fewer "
+        "metrics (`--test-metrics`). Files: [comparisons.csv](comparisons.csv), "
         "[comparisons.parquet](comparisons.parquet).", "",
         *([f"Tested metrics (`--test-metrics`): {', '.join(test_metrics)}; the tables and figures show every "
            "metric.", ""] if test_metrics else []),

@@ -317,6 +317,7 @@ def _relabellings(total: int, n: int) -> tuple[np.ndarray, bool]:
     return mask, exact
 
 
+@functools.lru_cache(maxsize=256)
 def smallest_pvalue(na: int, nb: int) -> float:
     """The smallest one-sided p-value that a permutation test of whole runs can give at ``na`` vs ``nb`` runs:
     1 / C(na + nb, na) (exact), or 1 / (B + 1) when the relabellings are sampled."""
@@ -333,7 +334,10 @@ def _null_statistics(pooled: np.ndarray, na: int, statistic: str) -> np.ndarray:
     if statistic == "prob":
         # P(A > B) + 0.5 P(A = B) is Mann-Whitney's U / (na nb), and U is A's rank sum (midranks for ties) less
         # na (na + 1) / 2: one product per relabelling and task instead of na x nb comparisons.
-        ranks = stats.rankdata(pooled, axis=0)
+        # midranks per column by counting (N is a few dozen runs at most): rank = #below + (#equal + 1) / 2
+        below = (pooled[None, :, :] < pooled[:, None, :]).sum(axis=1)
+        equal = (pooled[None, :, :] == pooled[:, None, :]).sum(axis=1)
+        ranks = below + (equal + 1) / 2
         return ((mask @ ranks - na * (na + 1) / 2) / (na * nb)).mean(axis=1)
     if statistic == "mean":
         a_sum = mask @ pooled
@@ -390,13 +394,16 @@ def permutation_pvalue(xs, ys) -> float:
 def welch_pvalues(xs, ys) -> tuple[float, float]:
     """One-sided p-values (A above B, A below B) of Welch's t-test on the runs' means over tasks (Welch-
     Satterthwaite degrees of freedom). NaN where both archs' runs are all equal (no spread to test against)."""
+    from scipy.special import stdtr  # the t distribution's CDF as a ufunc: calibrations run it millions of times
+
     x, y = as_runs(xs).mean(axis=1), as_runs(ys).mean(axis=1)
     if len(x) < 2 or len(y) < 2 or (np.ptp(x) == 0 and np.ptp(y) == 0):
         return float("nan"), float("nan")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # one arch without spread: Welch's t is still defined by the other's
-        greater = stats.ttest_ind(x, y, equal_var=False, alternative="greater").pvalue
-    return float(greater), float(1.0 - greater)
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    t = (x.mean() - y.mean()) / np.sqrt(vx + vy)
+    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))  # Welch-Satterthwaite
+    below = float(stdtr(df, t))
+    return 1.0 - below, below
 
 
 def run_pvalues(xs, ys, shift: float = 0.0) -> tuple[float, float]:
