@@ -1,7 +1,8 @@
 """Batched simulators: HSN (sensor network) and HMT (material transport), and any plugin's env.
 
-``make_env`` is the one entry point (it builds the env class of the name's spec in ``capcli.registry``);
-``api`` holds the contract (``Team``, ``StepResult``, ``Env``), ``teams`` the pools and the evaluation splits.
+``make_env`` is the one entry point (it builds the env class of the name's spec in ``capcli.registry``, checked
+against the spec by ``checks``); ``base`` holds ``BaseEnv``, the public base an env subclasses, ``api`` the
+contract (``Team``, ``StepResult``, ``Env``), ``teams`` the pools and the evaluation splits.
 """
 
 from __future__ import annotations
@@ -9,8 +10,8 @@ from __future__ import annotations
 import torch
 
 from capcli import registry, study
-from capcli.envs._base import OPTIONS, VARIANTS, check_options
 from capcli.envs.api import NUM_ACTIONS, POOL_SIZE, Env, StepResult, Team
+from capcli.envs.base import OPTIONS, VARIANTS, BaseEnv, EnvState, RobotState, State, check_options, masked
 from capcli.envs.hmt import HMTEnv
 from capcli.envs.hsn import HSNEnv
 from capcli.envs.teams import DEFAULT_SIZES, SPLITS, TeamResampler, pool, sample_split, training_teams
@@ -23,7 +24,7 @@ def make_env(
     num_envs: int,
     team_size: int,
     *,
-    variant: str = "paper",
+    variant: str = "",
     seed: int = 0,
     device: torch.device | str = "cpu",
     **options,
@@ -37,15 +38,16 @@ def make_env(
     ``env_offset: int = 0`` (env b draws its random starts as env ``env_offset + b``: a B=1
     env with ``env_offset=b`` replays env b of a bigger batch).
     """
-    from capcli.specs import resolve
+    from capcli.envs.checks import built_env, check_spec_fields
 
     spec = registry.get_env(name)  # ValueError naming the known envs
     check_options(name, options)
-    return resolve(spec.env_class)(num_envs, team_size, variant=variant, seed=seed, device=device, **options)
+    check_spec_fields(spec)
+    return built_env(spec, num_envs, team_size, variant=variant, seed=seed, device=device, **options)
 
 
 __all__ = [
-    "DEFAULT_SIZES", "ENV_NAMES", "NUM_ACTIONS", "OPTIONS",
-    "POOL_SIZE", "SPLITS", "VARIANTS", "Env", "HMTEnv", "HSNEnv", "StepResult", "Team", "TeamResampler",
-    "make_env", "pool", "sample_split", "training_teams",
+    "DEFAULT_SIZES", "ENV_NAMES", "NUM_ACTIONS", "OPTIONS", "POOL_SIZE", "SPLITS", "VARIANTS", "BaseEnv", "Env",
+    "EnvState", "HMTEnv", "HSNEnv", "RobotState", "State", "StepResult", "Team", "TeamResampler", "make_env",
+    "masked", "pool", "sample_split", "training_teams",
 ]

@@ -41,10 +41,7 @@ from __future__ import annotations
 
 import torch
 
-from capcli import study
-from capcli.envs import _rng
-from capcli.envs._base import BatchedEnv
-from capcli.envs.api import StepResult
+from capcli.envs.base import BaseEnv, EnvState, RobotState
 
 LUMBER_DEPOT = (0.5, 0.5)
 CONCRETE_DEPOT = (-0.5, 0.5)
@@ -54,7 +51,6 @@ START_SPREAD = 0.2
 DAMPING = 0.25
 DT = 0.1
 FORCE = 5.0
-MAX_STEPS = study.EPISODE_STEPS["hmt"]
 PICKUP_REWARD = 0.25
 DROPOFF_REWARD = 0.75
 SURPLUS_PENALTY = 0.10
@@ -69,89 +65,77 @@ def quota_range(team_size: int) -> tuple[int, int]:
     return int(0.5 * team_size), int(2 * team_size)
 
 
-class HMTEnv(BatchedEnv):
+CARRIES = ("lumber capacity", "concrete capacity")
+"""The capability names HMT reads: how much of each material a robot loads (a subclass's spec may add more)."""
+
+
+class HMTEnv(BaseEnv):
     """Batched HMT; see the module docstring. Options ``safety`` and ``eval_penalty`` do not apply."""
 
-    name = "hmt"
     obs_dim = 16
-    cap_dim = study.CAP_DIMS["hmt"]
-    max_steps = MAX_STEPS
     metric_names = ("lumber_remaining", "concrete_remaining", "quota_met", "surplus")
-    variants = ("paper", "reference", "per_unit")
     final_metrics = ("lumber_remaining", "concrete_remaining", "quota_met", "surplus")
-    """Metrics whose value at an episode's last step is the episode's value (the others: per-step mean)."""
-    cap_low, cap_high, cap_low_inclusive = 0.0, 1.0, True
-    _state_keys = ("pos", "vel", "load", "quotas", "delivered")
+    reads = CARRIES
+    load = RobotState(2, shown=True)
+    """(B, N, 2): lumber and concrete carried (a robot carries one material at a time)."""
+    quotas = EnvState(2)
+    """(B, 2): this episode's lumber and concrete quotas."""
+    delivered = EnvState(2)
+    """(B, 2): lumber and concrete delivered so far this episode."""
 
-    def __init__(self, num_envs: int, team_size: int, *, safety: bool = True, eval_penalty: bool = False, **kw) -> None:
-        device = torch.device(kw.get("device", "cpu"))
-        self._zones = torch.tensor([LUMBER_DEPOT, CONCRETE_DEPOT, SITE], device=device)
-        self._zone_x, self._zone_y = self._zones.T.contiguous()
-        self._obs_offset = torch.cat([torch.zeros(4), self._zones.flatten().cpu(), torch.zeros(6)]).to(device)
-        self._pos = torch.zeros(num_envs, team_size, 2, device=device)
-        self._vel = torch.zeros_like(self._pos)
-        self._load = torch.zeros_like(self._pos)
-        self._quotas = torch.zeros(num_envs, 2, device=device)
-        self._delivered = torch.zeros(num_envs, 2, device=device)
-        self._norm = 1.0 / (2 * team_size)
-        super().__init__(num_envs, team_size, **kw)
+    def make_world(self) -> None:
+        self.zones = torch.tensor([LUMBER_DEPOT, CONCRETE_DEPOT, SITE], device=self.device)
+        """(3, 2): lumber depot, concrete depot, construction site."""
+        self._zone_x, self._zone_y = self.zones.T.contiguous()
+        self._norm = 1.0 / (2 * self.team_size)
 
-    @property
-    def loads(self) -> torch.Tensor:
-        return self._load
-
-    @property
-    def quotas(self) -> torch.Tensor:
-        return self._quotas
-
-    @property
-    def delivered(self) -> torch.Tensor:
-        return self._delivered
-
-    def _reset_state(self, mask: torch.Tensor) -> None:
-        m3 = mask[:, None, None]
-        u = _rng.uniform(self._keys(stream=1), 2 * self.team_size).view(-1, self.team_size, 2)
-        start = self._zones[2] + (2 * u - 1) * START_SPREAD
+    def reset_state(self, mask: torch.Tensor) -> None:
+        u = self.uniform(stream=1, count=2 * self.team_size).view(-1, self.team_size, 2)
+        start = self.zones[2] + (2 * u - 1) * START_SPREAD
         low, high = quota_range(self.team_size)
-        quotas = (low + (_rng.uniform(self._keys(stream=2), 2) * (high - low)).floor()).clamp_max(high - 1)
-        self._pos = torch.where(m3, start, self._pos)
-        self._vel = torch.where(m3, 0.0, self._vel)
-        self._load = torch.where(m3, 0.0, self._load)
-        self._quotas = torch.where(mask[:, None], quotas, self._quotas)
-        self._delivered = torch.where(mask[:, None], 0.0, self._delivered)
+        quotas = (low + (self.uniform(stream=2, count=2) * (high - low)).floor()).clamp_max(high - 1)
+        self.pos = torch.where(mask[:, None, None], start, self.pos)
+        self.quotas = torch.where(mask[:, None], quotas, self.quotas)
 
-    def _refresh(self) -> None:
-        self._can_carry = self._caps > 0
+    def refresh(self) -> None:
+        self.carry = self.capability(*CARRIES)
+        """(B, N, 2): each robot's lumber and concrete capacity."""
+        self._can_carry = self.carry > 0
 
-    def _met(self, amount: torch.Tensor, quotas: torch.Tensor) -> torch.Tensor:
+    def met(self, amount: torch.Tensor, quotas: torch.Tensor) -> torch.Tensor:
+        """Whether ``amount`` meets ``quotas`` under this variant's rule (same shapes, bool)."""
         if self.variant == "reference":
             return amount > quotas + REFERENCE_MARGIN
         return amount >= quotas - PAPER_SLACK
 
-    def observe(self) -> torch.Tensor:
-        pos = self._pos
-        quota_state = torch.stack([self._quotas, self._delivered], -1).view(-1, 1, 4) * self._norm
-        quota_state = quota_state.expand(-1, self.team_size, -1)
-        # Layout: pos, vel, pos - lumber depot, pos - concrete depot, pos - site,
-        # lumber quota, lumber delivered, concrete quota, concrete delivered (all / 2N), loads.
-        return torch.cat([pos, self._vel, pos, pos, pos, quota_state, self._load], dim=-1).sub_(self._obs_offset)
-
-    def step(self, actions: torch.Tensor) -> StepResult:
-        self.check_actions(actions)
-        force = self._directions.index_select(0, actions.view(-1)).view_as(self._vel)
-        self._vel = torch.add(self._vel * (1 - DAMPING), force, alpha=FORCE * DT)
-        self._pos = torch.add(self._pos, self._vel, alpha=DT).clamp_(-1.0, 1.0)
-        self._steps = self._steps + 1
-        x, y = self._pos.unbind(-1)
+    def in_zones(self) -> torch.Tensor:
+        """(B, N, 3) bool: each robot inside the lumber depot, the concrete depot, the site."""
+        x, y = self.pos.unbind(-1)
         dx, dy = x.unsqueeze(-1) - self._zone_x, y.unsqueeze(-1) - self._zone_y
-        in_zone = torch.addcmul(dx * dx, dy, dy) < ZONE_RADIUS**2  # (B, N, 3): lumber, concrete, site
-        quotas = self._quotas.unsqueeze(1)  # (B, 1, 2)
+        return torch.addcmul(dx * dx, dy, dy) < ZONE_RADIUS**2
+
+    def observation_parts(self) -> list[torch.Tensor]:
+        pos, zones = self.pos, self.zones
+        quota_state = torch.stack([self.quotas, self.delivered], -1).view(-1, 1, 4) * self._norm
+        # pos, vel, pos - each zone, lumber quota and delivered, concrete quota and delivered (all / 2N), loads
+        return [pos, self.vel, pos - zones[0], pos - zones[1], pos - zones[2],
+                quota_state.expand(-1, self.team_size, -1), self.load]
+
+    def dynamics(self, actions: torch.Tensor) -> None:
+        force = self.action_directions(actions)
+        self.vel = torch.add(self.vel * (1 - DAMPING), force, alpha=FORCE * DT)
+        self.pos = torch.add(self.pos, self.vel, alpha=DT).clamp_(-1.0, 1.0)
+
+    def reward(self) -> torch.Tensor:
+        """Deliveries, then pickups, and the time penalty: the rules of the variant (module docstring)."""
+        in_zone = self.in_zones()
+        quotas, carry = self.quotas.unsqueeze(1), self.carry  # (B, 1, 2), (B, N, 2)
 
         # Deliveries, robots in index order: totals before and after each robot's own drop.
         # A robot carries one material, so team sums run over robots and materials at once.
         at_site = in_zone[..., 2:]
-        drop = self._load * at_site
-        after = self._delivered.unsqueeze(1) + drop.cumsum(1)
+        drop = self.load * at_site
+        after = self.delivered.unsqueeze(1) + drop.cumsum(1)
         before = after - drop
         if self.variant == "reference":
             over = after > quotas + REFERENCE_MARGIN
@@ -159,42 +143,44 @@ class HMTEnv(BatchedEnv):
             over_l, over_c = over.unbind(-1)
             before_l, before_c = (before > quotas + REFERENCE_MARGIN).unbind(-1)
             finishing = (over_l & over_c & ~(before_l & before_c)).any(-1)
-            reward = reward + (COMPLETION_BONUS * finishing) * self._quotas.sum(-1)
+            reward = reward + (COMPLETION_BONUS * finishing) * self.quotas.sum(-1)
         else:
             surplus = (after - torch.maximum(before, quotas)).clamp_min_(0)
             surplus = surplus.masked_fill_(surplus <= PAPER_SLACK, 0.0).sum((-1, -2))
             if self.variant == "per_unit":
                 useful = (torch.minimum(after, quotas) - before).clamp_min_(0).sum((-1, -2))
             else:
-                useful = ((drop > 0) & ~self._met(before, quotas)).sum((-1, -2), dtype=surplus.dtype)
+                useful = ((drop > 0) & ~self.met(before, quotas)).sum((-1, -2), dtype=surplus.dtype)
             reward = DROPOFF_REWARD * useful - SURPLUS_PENALTY * surplus
-        self._delivered = after[:, -1]
-        load = self._load.masked_fill(at_site, 0.0)
+        self.delivered = after[:, -1]
+        load = self.load.masked_fill(at_site, 0.0)
 
         # Pickups: an empty robot in a depot loads its full capacity of that material.
-        met = self._met(self._delivered, self._quotas)  # (B, 2)
+        met = self.met(self.delivered, self.quotas)  # (B, 2)
         load_l, load_c = load.unbind(-1)
         picking = in_zone[..., :2] & ((load_l + load_c) == 0).unsqueeze(-1) & self._can_carry
         if self.variant == "per_unit":
             # Pay only for what the quota still needs once the delivered and the in-transit
             # amounts are counted, robots in index order, so over-picking never pays.
-            picked = picking * self._caps
-            secured = (self._delivered + load.sum(1)).unsqueeze(1) + picked.cumsum(1)
+            picked = picking * carry
+            secured = (self.delivered + load.sum(1)).unsqueeze(1) + picked.cumsum(1)
             rewarded = (torch.minimum(secured, quotas) - (secured - picked)).clamp_min_(0).sum((-1, -2))
         else:
             rewarded = (picking & ~met.unsqueeze(1)).sum((-1, -2), dtype=reward.dtype)
-        self._load = torch.where(picking, self._caps, load)
-        done = met.all(-1)
+        self.load = torch.where(picking, carry, load)
         reward = torch.add(reward, rewarded, alpha=PICKUP_REWARD)
-        reward = torch.where(done, reward, reward - TIME_PENALTY * self.team_size)
+        return torch.where(met.all(-1), reward, reward - TIME_PENALTY * self.team_size)
 
-        remaining = (self._quotas - self._delivered) / self._quotas.clamp_min(1.0)
+    def terminated(self) -> torch.Tensor:
+        """Both quotas met."""
+        return self.met(self.delivered, self.quotas).all(-1)
+
+    def metrics(self) -> dict[str, torch.Tensor]:
+        remaining = (self.quotas - self.delivered) / self.quotas.clamp_min(1.0)
         lumber_remaining, concrete_remaining = remaining.unbind(-1)
-        metrics = {
+        return {
             "lumber_remaining": lumber_remaining,
             "concrete_remaining": concrete_remaining,
-            "quota_met": done.to(reward.dtype),
-            "surplus": (self._delivered - self._quotas).clamp_min_(0).sum(-1),
+            "quota_met": self.terminated().to(lumber_remaining.dtype),
+            "surplus": (self.delivered - self.quotas).clamp_min_(0).sum(-1),
         }
-        truncated = (self._steps >= MAX_STEPS) & ~done
-        return StepResult(self.observe(), reward, done, truncated, metrics)

@@ -40,10 +40,8 @@ from __future__ import annotations
 
 import torch
 
-from capcli import study
-from capcli.envs import _pairs, _rng
-from capcli.envs._base import BatchedEnv
-from capcli.envs.api import StepResult
+from capcli.envs import _pairs
+from capcli.envs.base import BaseEnv
 
 ARENA = (1.6, 1.0)
 GOAL_AREA = (1.4, 0.9)
@@ -55,7 +53,6 @@ STOP_RADIUS = 0.02
 SAFETY_DISTANCE = 0.17
 COLLISION_DISTANCE = 0.135
 LATTICE = 0.3
-MAX_STEPS = study.EPISODE_STEPS["hsn"]
 RADIUS_BOUNDS = (0.0, 1.0)
 """Sensing radii must lie in (0, 1] m (training robots use 0.2..0.6)."""
 
@@ -110,55 +107,43 @@ def safe_displacement(
     return _pairs.safe_displacement(positions, displacement, half_extent, SAFETY_DISTANCE)
 
 
-class HSNEnv(BatchedEnv):
+class HSNEnv(BaseEnv):
     """Batched HSN; see the module docstring for the model. Capability: sensing radius (1-D)."""
 
-    name = "hsn"
     obs_dim = 2
-    cap_dim = study.CAP_DIMS["hsn"]
-    max_steps = MAX_STEPS
     metric_names = ("overlap", "connected", "collisions", "boundary_violations", "violations")
+    reads = ("sensing radius",)
     cap_low, cap_high, cap_low_inclusive = RADIUS_BOUNDS[0], RADIUS_BOUNDS[1], False
-    _state_keys = ("pos", "vel")
 
-    def __init__(self, num_envs: int, team_size: int, *, safety: bool = True, eval_penalty: bool = False, **kw) -> None:
+    def make_world(self) -> None:
         lattice = _lattice()
-        if team_size > lattice.shape[0]:
-            raise ValueError(f"hsn: team_size must be <= {lattice.shape[0]} (start lattice nodes), got {team_size}")
-        device = torch.device(kw.get("device", "cpu"))
-        self.safety = bool(safety)
-        self.eval_penalty = bool(eval_penalty)
-        self._lattice = lattice.to(device)
-        self._goal_high = torch.tensor(GOAL_AREA, device=device)
+        if self.team_size > lattice.shape[0]:
+            raise ValueError(f"hsn: team_size must be <= {lattice.shape[0]} (start lattice nodes), "
+                             f"got {self.team_size}")
+        self._lattice = lattice.to(self.device)
+        self._goal_high = torch.tensor(GOAL_AREA, device=self.device)
         self._goal_low = -self._goal_high
-        self._arena = torch.tensor(ARENA, device=device)
-        self._pos = torch.zeros(num_envs, team_size, 2, device=device)
-        self._vel = torch.zeros_like(self._pos)
-        self._no_loads = torch.zeros(num_envs, team_size, 0, device=device)
-        super().__init__(num_envs, team_size, **kw)
+        self._arena = torch.tensor(ARENA, device=self.device)
 
-    @property
-    def loads(self) -> torch.Tensor:
-        return self._no_loads
-
-    def _reset_state(self, mask: torch.Tensor) -> None:
-        u = _rng.uniform(self._keys(stream=1), self._lattice.shape[0])
+    def reset_state(self, mask: torch.Tensor) -> None:
+        u = self.uniform(stream=1, count=self._lattice.shape[0])
         nodes = u.argsort(dim=1, stable=True)[:, : self.team_size]
-        self._pos = torch.where(mask[:, None, None], self._lattice[nodes], self._pos)
-        self._vel = torch.where(mask[:, None, None], 0.0, self._vel)
+        self.pos = torch.where(mask[:, None, None], self._lattice[nodes], self.pos)
 
-    def _refresh(self) -> None:
+    def refresh(self) -> None:
         # Team constants per pair, and the pair distances the next step's safety check reads.
-        self._pair_radii = _pairs.pair_radii(self._caps[..., 0])
-        self._pair_dist = _pairs.pair_distances(self._pos)
+        self._pair_radii = _pairs.pair_radii(self.capability("sensing radius")[..., 0])
+        self.pair_distances = _pairs.pair_distances(self.pos)
+        """(B, N, N): distances between robots, as of the last step or reset."""
 
-    def observe(self) -> torch.Tensor:
-        return self._pos.clone()
+    def observation_parts(self) -> list[torch.Tensor]:
+        return [self.pos]
 
-    def _move(self, actions: torch.Tensor) -> torch.Tensor:
-        """Straight-line displacement of the step, before safety (closed form of the 29 sub-steps)."""
-        pos = self._pos
-        step = self._directions.index_select(0, actions.view(-1)).view_as(pos)
+    def move(self, actions: torch.Tensor) -> torch.Tensor:
+        """actions (B, N) long -> (B, N, 2): the step's straight-line displacement, before safety (closed form of
+        the 29 sub-steps)."""
+        pos = self.pos
+        step = self.action_directions(actions)
         goal = torch.minimum(torch.maximum(torch.add(pos, step, alpha=GOAL_STEP), self._goal_low), self._goal_high)
         delta = goal - pos
         dist = _pairs.norm2(delta).unsqueeze(-1)
@@ -172,40 +157,43 @@ class HSNEnv(BatchedEnv):
         would change nothing (up to float rounding); whether an env is filtered depends only
         on its own state, so results stay independent of the batch.
         """
-        near = (self._pair_dist < _NEAR).any(-1)
+        near = (self.pair_distances < _NEAR).any(-1)
         index = near.nonzero().squeeze(1)
         if index.numel() == self.num_envs:
-            return _pairs.safe_displacement(self._pos, move, self._goal_high, SAFETY_DISTANCE)
+            return _pairs.safe_displacement(self.pos, move, self._goal_high, SAFETY_DISTANCE)
         if index.numel() == 0:
             return move
-        sub = _pairs.safe_displacement(self._pos[index], move[index], self._goal_high, SAFETY_DISTANCE)
+        sub = _pairs.safe_displacement(self.pos[index], move[index], self._goal_high, SAFETY_DISTANCE)
         return move.index_copy(0, index, sub)
 
-    def step(self, actions: torch.Tensor) -> StepResult:
-        self.check_actions(actions)
-        move = self._move(actions)
+    def dynamics(self, actions: torch.Tensor) -> None:
+        move = self.move(actions)
         if self.safety:
             move = self._safe(move)
-        self._pos = self._pos + move
-        self._vel = move * (1 / _STEP_TIME)
-        self._steps = self._steps + 1
+        self.pos = self.pos + move
+        self.vel = move * (1 / _STEP_TIME)
+        self.pair_distances = _pairs.pair_distances(self.pos)
 
-        d = self._pair_dist = _pairs.pair_distances(self._pos)
-        pr = self._pair_radii
-        reward = _pairs.reward(d, pr)
-        collisions = (d < COLLISION_DISTANCE).sum(-1, dtype=torch.float32)
-        outside = (self._pos.abs() > self._arena).any(-1).sum(-1, dtype=torch.float32)
-        violations = (collisions + outside).clamp_max_(1.0)
+    def _violations(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        collisions = (self.pair_distances < COLLISION_DISTANCE).sum(-1, dtype=torch.float32)
+        outside = (self.pos.abs() > self._arena).any(-1).sum(-1, dtype=torch.float32)
+        return collisions, outside, (collisions + outside).clamp_max_(1.0)
+
+    def reward(self) -> torch.Tensor:
+        reward = _pairs.reward(self.pair_distances, self._pair_radii)
         if self.variant == "reference":
-            reward = reward - _pairs.norm2(self._pos).amin(-1)
+            reward = reward - _pairs.norm2(self.pos).amin(-1)
             if self.eval_penalty:
-                reward = reward - violations
-        metrics = {
+                reward = reward - self._violations()[2]
+        return reward
+
+    def metrics(self) -> dict[str, torch.Tensor]:
+        d, pr = self.pair_distances, self._pair_radii
+        collisions, outside, violations = self._violations()
+        return {
             "overlap": _pairs.overlap(d, pr),
             "connected": _pairs.connected(d, pr, self.team_size).to(torch.float32),
             "collisions": collisions,
             "boundary_violations": outside,
             "violations": violations,
         }
-        truncated = self._steps >= MAX_STEPS
-        return StepResult(self._pos.clone(), reward, torch.zeros_like(truncated), truncated, metrics)

@@ -38,7 +38,7 @@ def scripted_actions(env: HMTEnv, strategy: str) -> torch.Tensor:
     carrying = env.loads.sum(-1, keepdim=True) > 0
     target = torch.where(carrying, zones[2], zones[material])
     error = target - env.positions - _VELOCITY_LEAD * env.velocities
-    return (error.unsqueeze(-2) * env._directions).sum(-1).argmax(-1)
+    return (error.unsqueeze(-2) * env.directions).sum(-1).argmax(-1)
 
 
 @dataclass

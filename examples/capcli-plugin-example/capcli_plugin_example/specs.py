@@ -1,11 +1,11 @@
-"""The two specs the entry points name. Torch-free, like capcli's own: ``capcli report`` and ``capcli runs``
+"""The specs the entry points name. Torch-free, like capcli's own: ``capcli report`` and ``capcli runs``
 read specs without loading torch, so the actor and the env are dotted paths, imported when a run needs them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
-from capcli.registry import HSN
+from capcli.registry import HMT, HSN
 from capcli.schema import ArchConfig
 from capcli.specs import ArchSpec, EnvSpec, Inputs, Scene
 
@@ -52,4 +52,19 @@ HSN_SPEED = EnvSpec(
     summary=HSN.summary,
     geometry=HSN.geometry,
     scene=Scene(disc_capability=0, label_names=("r", "v")),
+)
+
+HMT_BATTERY = replace(
+    HMT,
+    name="hmt_battery",
+    title="HMT-battery",
+    capabilities=(*HMT.capabilities, "battery"),  # the env reads each by name: this is the one list of them
+    env_class="capcli_plugin_example.battery:BatteryHMTEnv",
+    pool="capcli_plugin_example.battery:pool",
+    new_robots="capcli_plugin_example.battery:new_robots",
+    new_robots_text="lumber ~ U(0, 1), concrete = 1 - lumber, battery in [0.35, 1)",
+    paper_total_steps=None,
+    # Replay colours a robot by its first two shown columns only once capcli's scene code ignores the charge
+    # column beside them (the charge is recorded in the /state topic's loads either way).
+    scene=Scene(load_colours=False, label_names=("L", "C", "B")),
 )

@@ -28,17 +28,13 @@ def new_robots(u: torch.Tensor) -> torch.Tensor:
 
 
 class HSNSpeedEnv(hsn.HSNEnv):
-    name = "hsn_speed"
+    """HSN whose robots also have a speed factor (its spec's capability "speed")."""
+
     obs_dim = 3
-    cap_dim = 2
-    variants = ("paper",)
+    reads = ("sensing radius", "speed")
 
-    def observe(self) -> torch.Tensor:
-        return torch.cat([self._pos, self._caps[..., 1:2]], dim=-1)
+    def observation_parts(self) -> list[torch.Tensor]:
+        return [*super().observation_parts(), self.capability("speed")]
 
-    def _move(self, actions: torch.Tensor) -> torch.Tensor:
-        return super()._move(actions) * self._caps[..., 1:2]
-
-    def step(self, actions: torch.Tensor):
-        result = super().step(actions)
-        return type(result)(self.observe(), result.reward, result.terminated, result.truncated, result.metrics)
+    def move(self, actions: torch.Tensor) -> torch.Tensor:
+        return super().move(actions) * self.capability("speed")
