@@ -5,8 +5,8 @@ runs that differ in a setting. ``--compare`` names the keys that may differ; eve
 (``setup.check_setups`` still refuses what differs unnamed). Each setting of an architecture becomes one
 group of the tables and figures (``CA(MLP) · algo.ent_coef=0.05``), and every pair of settings is compared
 per env, split and metric with the claims' machinery: the probability of improvement over seeds (rliable,
-stratified by team size, bootstrap CI) and the stratified permutation test, with Holm's correction over all
-of the report's comparisons so that "better" keeps its 5% error rate however many pairs there are.
+bootstrap CI of whole runs) and the claims' whole-run test (``stats.run_pvalues``), with Holm's correction over
+all of the report's comparisons so that "better" keeps its 5% error rate however many pairs there are.
 """
 
 from __future__ import annotations
