@@ -26,13 +26,11 @@ def check_spec_fields(spec: EnvSpec) -> None:
     if _CHECKED.get(spec.name) is spec:
         return
     from capcli.envs.base import BaseEnv
-    from capcli.envs.teams import pool_capabilities
 
     who, width = _who(spec), spec.cap_dim
     try:
-        caps = pool_capabilities(spec.name)
-    except ValueError as err:
-        raise UserError(f"{who}: its field pool does not match its capabilities {spec.capabilities} ({err})") from None
+        value = resolve(spec.pool)
+        caps = torch.as_tensor(value() if callable(value) else value, dtype=torch.float32)
     except Exception as err:
         raise UserError(f"{who}: its field pool does not load ({type(err).__name__}: {err})") from None
     _check_width(who, "pool", tuple(caps.shape), (POOL_SIZE, width), spec)
