@@ -77,3 +77,28 @@ def test_bench_train_numbers_are_the_real_trainers(tmp_path):
     assert row.update_sps == pytest.approx(8 / update_s)
     assert row.end_to_end_sps == pytest.approx(8 / (rollout_s + update_s))
     assert row.bound_sps > 0 and row.end_to_end_cpu_sps > 0
+
+
+def test_flops_are_counted_from_the_products_shapes():
+    """A 20-64-64-5 MLP on 5,184 rows: 2 x rows x (20 x 64 + 64 x 64 + 64 x 5) FLOPs forward, by hand."""
+    import torch
+
+    from capcli.bench.roofline import count_flops, matmul_gflops
+
+    mlp = torch.nn.Sequential(torch.nn.Linear(20, 64), torch.nn.ReLU(), torch.nn.Linear(64, 64), torch.nn.ReLU(),
+                              torch.nn.Linear(64, 5))
+    x = torch.randn(5184, 20)
+    with torch.no_grad():
+        assert count_flops(lambda: mlp(x)) == 2 * 5184 * (20 * 64 + 64 * 64 + 64 * 5)
+    assert matmul_gflops(torch.float32, n=256, repeats=1) > 0
+
+
+def test_bench_train_rows_carry_the_roofline():
+    result = runner.invoke(app, ["bench", "train", "--json", "--updates", "1", "env=hmt", "arch=ca_gnn",
+                                 "torch_threads=1", *TINY])
+    assert result.exit_code == 0, result.output
+    (row,) = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    # the update runs forward and backward of what the rollout runs forward: it does more arithmetic per step
+    assert 0 < row["rollout_flops_per_step"] < row["update_flops_per_step"]
+    assert row["peak_fp32_gflops"] > 0 and row["peak_bf16_gflops"] > 0
+    assert abs(row["of_fp32_peak"] - row["gflops"] / row["peak_fp32_gflops"]) < 1e-9

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from capcli.bench.roofline import Peaks, count_flops, measure_peaks
 from capcli.envs.api import Team
 from capcli.errors import UserError
 from capcli.orchestration.config import compose
@@ -53,25 +54,38 @@ class TrainBenchRow:
     of_bound: float
     end_to_end_cpu_sps: float
     """Steps per process CPU second (all threads): on a shared machine, less disturbed by waiting."""
+    rollout_flops_per_step: float = 0.0
+    """The rollout networks' matrix-product FLOPs per env step (actor forwards, the two critic passes)."""
+    update_flops_per_step: float = 0.0
+    """The update's matrix-product FLOPs per env step (epochs x minibatches of forward + backward)."""
+    gflops: float = 0.0
+    """End to end: (rollout + update FLOPs) / (rollout + update seconds)."""
+    bound_gflops: float = 0.0
+    """The same FLOPs over the compute bound's seconds: the networks' own speed on these shapes."""
+    peak_fp32_gflops: float = 0.0
+    """The core's FP32 matmul peak (2048^3) on this row's thread count, measured once per call."""
+    peak_bf16_gflops: float = 0.0
+    of_fp32_peak: float = 0.0
+    of_bf16_peak: float = 0.0
 
 
-def compute_bound_seconds(parts: Parts, buf: Rollout, algo: AlgoConfig) -> float:
-    """Seconds for the networks' own work on one rollout's shapes (data from a real rollout).
-
-    The same calls ``ppo.train`` makes, minus everything else: T actor forwards (inference
-    mode, as in the rollout), the two critic passes, then epochs x minibatches of forward +
-    backward + Adam step on contiguous slices of inputs built once (no shuffling, no gradient
-    clipping, no advantages, no logging).
-    """
-    T, B, N = buf.actions.shape
-    rows = T * B
-    start = time.perf_counter()
+def _bound_rollout(parts: Parts, buf: Rollout) -> None:
+    """The rollout's network work: T actor forwards (inference mode, as in the rollout), the two critic passes."""
+    T = buf.actions.shape[0]
     with torch.inference_mode():
         for t in range(T):
             parts.actor(buf.obs[t], Team(buf.capabilities[t], buf.ids[t]), buf.adjacency[t])
         team = buf.team()
         parts.critic(buf.obs.flatten(0, 1), team)
         parts.critic(buf.next_obs.flatten(0, 1), team)
+
+
+def _bound_update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> None:
+    """The update's network work: epochs x minibatches of forward + backward + Adam step on contiguous slices of
+    inputs built once (no shuffling, no gradient clipping, no advantages, no logging)."""
+    T, B, N = buf.actions.shape
+    rows = T * B
+    team = buf.team()
     inputs = parts.actor.inputs(buf.obs.flatten(0, 1), team)
     adjacency, actions = buf.adjacency.flatten(0, 1).to(inputs.dtype), buf.actions.flatten(0, 1)
     old_logprob, target = buf.logprobs.flatten(0, 1), torch.zeros(rows, N, device=inputs.device)
@@ -87,6 +101,14 @@ def compute_bound_seconds(parts: Parts, buf: Rollout, algo: AlgoConfig) -> float
             parts.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             parts.optimizer.step()
+
+
+def compute_bound_seconds(parts: Parts, buf: Rollout, algo: AlgoConfig) -> float:
+    """Seconds for the networks' own work on one rollout's shapes (data from a real rollout): the same calls
+    ``ppo.train`` makes, minus everything else (``_bound_rollout``, then ``_bound_update``)."""
+    start = time.perf_counter()
+    _bound_rollout(parts, buf)
+    _bound_update(parts, buf, algo)
     return time.perf_counter() - start
 
 
@@ -97,11 +119,16 @@ class _PhaseTimes(Callback):
         self.bound, self.algo, self.warmup = bound, algo, warmup
         self.rollout_s = self.update_s = self.bound_s = self.rollout_cpu = self.update_cpu = math.inf
         self.measured, self.threads = 0, 0
+        self.rollout_flops = self.update_flops = 0
 
     def on_update_end(self, info: TrainInfo) -> bool:
         assert info.rollout is not None  # always set by the trainer
         if info.updates <= self.warmup:  # the twin warms up too (Adam's state, autograd), unmeasured
             compute_bound_seconds(self.bound, info.rollout, self.algo)
+            # the FLOPs depend on the shapes alone: counted once, on the twin
+            buf = info.rollout
+            self.rollout_flops = count_flops(lambda: _bound_rollout(self.bound, buf))
+            self.update_flops = count_flops(lambda: _bound_update(self.bound, buf, self.algo))
             return True
         self.rollout_s, self.update_s = min(self.rollout_s, info.rollout_s), min(self.update_s, info.update_s)
         self.rollout_cpu = min(self.rollout_cpu, info.rollout_cpu_s)
@@ -114,7 +141,7 @@ class _PhaseTimes(Callback):
 
 
 def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = (), threads: int = 1,
-              run_dir: Path | None = None) -> TrainBenchRow:
+              run_dir: Path | None = None, peaks: Peaks | None = None) -> TrainBenchRow:
     """One row: ``ppo.train`` for ``updates`` + 1 updates on ``threads`` torch threads, in ``run_dir`` (a
     temporary folder if None).
 
@@ -133,6 +160,11 @@ def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = (), 
         raise RuntimeError(f"bench train: the trainer ran {result.updates} updates ({timer.measured} measured), "
                            f"{updates + 1} were asked for")
     total = timer.rollout_s + timer.update_s
+    if peaks is None or peaks.threads != timer.threads:
+        torch.set_num_threads(timer.threads)
+        peaks = measure_peaks()
+    flops = timer.rollout_flops + timer.update_flops
+    gflops = flops / total / 1e9
     return TrainBenchRow(
         env, arch, algo.num_envs, algo.num_steps, cfg.env.team_size, timer.threads,
         end_to_end_sps=steps_per_update / total, rollout_share=timer.rollout_s / total,
@@ -140,6 +172,11 @@ def bench_one(env: str, arch: str, updates: int, overrides: Sequence[str] = (), 
         update_sps=steps_per_update / timer.update_s, bound_sps=steps_per_update / timer.bound_s,
         of_bound=(steps_per_update / total) / (steps_per_update / timer.bound_s),
         end_to_end_cpu_sps=steps_per_update / (timer.rollout_cpu + timer.update_cpu),
+        rollout_flops_per_step=timer.rollout_flops / steps_per_update,
+        update_flops_per_step=timer.update_flops / steps_per_update, gflops=gflops,
+        bound_gflops=flops / timer.bound_s / 1e9, peak_fp32_gflops=peaks.fp32_gflops,
+        peak_bf16_gflops=peaks.bf16_gflops, of_fp32_peak=gflops / peaks.fp32_gflops,
+        of_bf16_peak=gflops / peaks.bf16_gflops,
     )
 
 
@@ -186,14 +223,24 @@ def run_train_bench(json_lines: bool, updates: int, overrides: Sequence[str] = (
     rows = []
     if not json_lines:
         print(f"{'env':4} {'arch':10} {'B x T':>8} {'thr':>3} {'e2e sps':>9} {'rollout':>8} {'update':>7} "
-              f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8}")
+              f"{'bound sps':>10} {'of bound':>8} {'cpu sps':>8} {'kFLOP/step':>10} {'GFLOP/s':>8} "
+              f"{'of fp32':>7} {'of bf16':>7}")
+    peaks: dict[int, Peaks] = {}
     for n_threads, env, arch in [(n, e, a) for n in thread_counts for e in envs for a in archs]:
-        row = bench_one(env, arch, updates, rest, threads=n_threads)  # the trainer applies torch_threads
+        if n_threads not in peaks:  # the core's peaks, once per thread count of this call
+            torch.set_num_threads(n_threads)
+            peaks[n_threads] = measure_peaks()
+        row = bench_one(env, arch, updates, rest, threads=n_threads, peaks=peaks[n_threads])
         rows.append(row)
         if json_lines:
             print(json.dumps(asdict(row)), flush=True)
         else:
             print(f"{row.env:4} {row.arch:10} {f'{row.num_envs}x{row.num_steps}':>8} {row.threads:>3} "
                   f"{row.end_to_end_sps:9.0f} {row.rollout_share:8.0%} {row.update_share:7.0%} "
-                  f"{row.bound_sps:10.0f} {row.of_bound:8.0%} {row.end_to_end_cpu_sps:8.0f}", flush=True)
+                  f"{row.bound_sps:10.0f} {row.of_bound:8.0%} {row.end_to_end_cpu_sps:8.0f} "
+                  f"{(row.rollout_flops_per_step + row.update_flops_per_step) / 1e3:10.1f} {row.gflops:8.1f} "
+                  f"{row.of_fp32_peak:7.1%} {row.of_bf16_peak:7.1%}", flush=True)
+    if peaks and not json_lines:
+        print("peaks (2048^3 matmul): " + "; ".join(f"{t} thread(s): FP32 {p.fp32_gflops:.1f}, BF16 "
+                                                   f"{p.bf16_gflops:.1f} GFLOP/s" for t, p in peaks.items()))
     return rows
