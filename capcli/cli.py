@@ -14,7 +14,7 @@ from typer.core import TyperCommand, TyperOption
 
 from capcli import __version__
 from capcli.cli_bench import bench_app
-from capcli.cli_parts import _csv_ints, stops_cleanly, user_errors
+from capcli.cli_parts import _csv_ints, checked_store, stops_cleanly, user_errors
 from capcli.errors import UserError
 
 # Typer 0.29 shows every bool option with a type (`--force <bool>`, even `--help <bool>`); a flag takes
@@ -94,9 +94,13 @@ def _store_override(overrides: list[str], store: Optional[Path]) -> list[str]:
     if store is None:
         return overrides
     given = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("store.root=")]
+    from capcli.orchestration.output_keys import hydra_quoted
+
     if any(Path(g) != store for g in given):
         raise UserError(f"--store {store} and store.root={given[-1]} disagree; give one of them")
-    return [*overrides, f"store.root={store}"] if not given else overrides
+    # quoted: a path is a path to Hydra too, never a sweep (a,b), an interpolation (${...}) or a syntax error
+    rest = [o for o in overrides if not o.lstrip("+").startswith("store.root=")]
+    return [*rest, f"store.root={hydra_quoted(str(checked_store(store)))}"]
 
 
 @app.command(context_settings={"allow_extra_args": False}, cls=_TrainCommand)
@@ -155,7 +159,7 @@ def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the r
     """The store as a table: experiment, env, arch, seed, status, steps, last return, updated."""
     from capcli.store.listing import print_runs
 
-    print_runs(store)
+    print_runs(checked_store(store))
 
 
 # --- evaluate / replay / store -----------------------------------------------------------
@@ -191,6 +195,7 @@ def evaluate(
     from capcli.evaluation import EvalOptions, evaluate_store
     from capcli.study import SPLITS
 
+    checked_store(store)
     splits = list(SPLITS) if split == "all" else [s.strip() for s in split.split(",") if s.strip()]
     if len(splits) > 1 and sizes:
         raise UserError("--sizes applies to one split (each split has its own sizes); give one --split with it")
@@ -218,7 +223,8 @@ def replay(
     """Draw one evaluation episode from its MCAP file."""
     from capcli.replay import replay_episode
 
-    path = replay_episode(run_dir, split=split, episode=episode, out=out)
+    path = replay_episode(checked_store(run_dir, "the run folder"), split=split, episode=episode,
+                          out=checked_store(out, "--out"))
     typer.echo(f"wrote {path}")
 
 
@@ -252,7 +258,7 @@ def export_mlflow(
 
     from capcli.report.mlflow_export import default_uri, export_store
 
-    done = export_store(store, experiment, tracking_uri)
+    done = export_store(checked_store(store), experiment, tracking_uri)
     for item in done:
         if item.action == "skipped":
             typer.echo(f"skipped {item.run}: {item.note}", err=True)
@@ -302,16 +308,21 @@ def report(
     from capcli import stopping
     from capcli.report import build_report
     from capcli.report.load import resolve_experiment
+    from capcli.store import report_folder
 
-    target = out if out is not None else store / resolve_experiment(store, experiment) / "report"
-    if target.exists() and not target.is_dir():
-        raise UserError(f"--out {target} is a file; point --out at a folder (it is created if missing)")
+    checked_store(store)
+    if out is not None:
+        checked_store(out, "--out")
+    name = resolve_experiment(store, experiment)
+    target = out if out is not None else store / name / "report"
     if out is None and (link := next((p for p in (target, target.parent) if p.is_symlink()), None)):
         raise UserError(f"{link} is a symbolic link (to {os.readlink(link)}): capcli writes only inside the store "
                         f"{store}; replace it with a real folder, or write the report elsewhere with --out DIR")
     # Built beside the target and swapped in whole: an interrupted, failed or refused report leaves the old
-    # one as it was (or none), never a mix.
-    building = target.parent / f".{target.name}.building-{os.getpid()}"
+    # one as it was (or none), never a mix; and only a folder that was a report (or empty) is ever replaced.
+    report_folder.check_replaceable(target, default=out is None)
+    report_folder.remove_stale(target)
+    building = report_folder.building_folder(target)
     try:
         try:
             from capcli.report.compare import parse_keys
@@ -325,8 +336,9 @@ def report(
             if stopping.received():  # an interrupt that a library turned into its own error
                 raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None
             raise
+        report_folder.write_marker(building, name)
         with stopping.deferred():  # the swap is never cut in half
-            _swap_in(building, target)
+            report_folder.swap_in(building, target, default=out is None)
     except OSError as err:
         where = err.filename or target
         if str(where).startswith(str(building)):
@@ -341,17 +353,6 @@ def report(
     finally:
         shutil.rmtree(building, ignore_errors=True)  # only ever our own temporary folder
     typer.echo(f"report: {target / 'REPORT.md'}")
-
-
-def _swap_in(building: Path, target: Path) -> None:
-    """Replace the folder ``target`` by ``building`` (two renames in one folder; the old one is removed after)."""
-    import shutil
-
-    old = target.parent / f".{target.name}.old-{os.getpid()}"
-    if target.exists():
-        os.rename(target, old)
-    os.rename(building, target)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 @report_app.command("calibrate")

@@ -4,6 +4,8 @@ SIGTERM or Ctrl-C, and comma lists of integers."""
 from __future__ import annotations
 
 import functools
+import os
+from pathlib import Path
 from typing import Optional, overload
 
 import typer
@@ -74,3 +76,15 @@ def _csv_ints(text: Optional[str], what: str) -> Optional[list[int]]:
     if not values or any(v <= 0 for v in values):
         raise UserError(f"{what} must be positive integers like 3,4,5, got {text!r}")
     return values
+
+
+def checked_store(path: Path, what: str = "--store") -> Path:
+    """``path`` unless it cannot be written into a UTF-8 file (config.yaml, REPORT.md): a folder whose name is
+    not UTF-8 is refused by every command alike, before anything is read or written."""
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        shown = os.fsencode(path).decode("utf-8", "backslashreplace")
+        raise UserError(f"{what} {shown} is not valid UTF-8, and capcli records paths in UTF-8 files (config.yaml, "
+                        "run.json, REPORT.md); rename the folder to a UTF-8 name") from None
+    return path

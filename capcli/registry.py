@@ -110,6 +110,11 @@ def _is_registered(kind: str, ep: object) -> bool:
     return spec is not None and spec.source != "capcli" and spec.source == str(getattr(ep, "value", "")).split(":")[0]
 
 
+RESERVED_ENV_NAMES = ("report", "search", "mlflow")
+"""The folders capcli writes into ``STORE/<experiment>/`` itself (the report, a search, MLflow's store), where
+each env has its folder too: no env may take one of these names (issue 29 §2)."""
+
+
 def register(kind: str, spec: ArchSpec | EnvSpec) -> None:
     """Add a plugin's checked spec; ``PluginError`` when its name is capcli's own or another plugin's."""
     table: dict = _ARCHS if kind == "archs" else _ENVS
@@ -118,6 +123,10 @@ def register(kind: str, spec: ArchSpec | EnvSpec) -> None:
     if spec.name in own:
         raise plugins.PluginError(f"plugin {spec.source}: its {what} {spec.name!r} clashes with capcli's own "
                                   f"{what} {spec.name!r}; give it another name")
+    if kind == "envs" and spec.name in RESERVED_ENV_NAMES:  # an env's folder sits beside these, and is lost
+        raise plugins.PluginError(f"plugin {spec.source}: its env {spec.name!r} would name a folder that capcli "
+                                  f"itself uses in an experiment folder ({', '.join(RESERVED_ENV_NAMES)} are "
+                                  "reserved); give it another name")
     old = table.get(spec.name)
     if old is not None and old.source != spec.source:
         raise plugins.PluginError(f"plugin {spec.source}: its {what} {spec.name!r} clashes with the one from "

@@ -31,6 +31,18 @@ def _register_plugins(run: Any) -> None:
         pass
 
 
+def _check_split(split: str) -> None:
+    """A split is a name (``new-teams``, or with its variant: ``new-teams@comm_radius=0.6``), never a path: a
+    ``../`` in it would read another run's file (issue 29 §6)."""
+    from capcli.specs import SPLITS
+    from capcli.store.folder_names import parse_eval_name
+
+    parsed = parse_eval_name(split)
+    if parsed is None or parsed[0] not in SPLITS:
+        raise UserError(f"--split {split!r} is not a split: give one of {', '.join(SPLITS)} (or one with its "
+                        "evaluation variant, e.g. new-teams@comm_radius=0.6, as eval/ names its files)")
+
+
 def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
     from capcli.store.atomic import publish
     from capcli.store.episodes import iter_steps, read_metadata, read_summaries
@@ -44,6 +56,7 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
             f"{run.path} does not exist; give a run folder STORE/<experiment>/<env>/<arch>/seed_<k> "
             "(`capcli runs` lists them)"
         )
+    _check_split(split)
     _register_plugins(run)
     path = run.eval_path(split)
     if not path.is_file():
@@ -112,12 +125,14 @@ def _world_problem(world: Any) -> str:
         return ""
     arena = world.get("arena")
 
-    def numbers(value: Any, n: int) -> bool:
+    def numbers(value: Any, n: int) -> bool:  # finite and of a size a figure can hold (1e308 overflows it)
         return (isinstance(value, list) and len(value) == n
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < 1e6 for v in value))
 
     if not numbers(arena, 4):
-        return f"its metadata has world.arena={arena!r} (4 numbers: x0, x1, y0, y1)"
+        return f"its metadata has world.arena={arena!r} (4 finite numbers in metres: x0, x1, y0, y1)"
+    if not (arena[0] < arena[1] and arena[2] < arena[3]):
+        return f"its metadata has world.arena={arena!r} (x0 < x1 and y0 < y1)"
     zones = world.get("zones", [])
     if not isinstance(zones, list) or not all(isinstance(z, dict) and isinstance(z.get("name"), str)
                                               and numbers(z.get("center"), 2) and numbers([z.get("radius")], 1)

@@ -82,6 +82,19 @@ def _check_meaningful(sizes: list[int], runs: list[Any]) -> None:
                             f"(e.g. --sizes {big})" + (f", or evaluate only --env {fine[0]}" if fine else ""))
 
 
+def _check_buildable(sizes: list[int], envs: list[str]) -> None:
+    """Each env at each size, built once with one env before any run starts: a size an env cannot hold (HSN's
+    start lattice) is one message here, not a failure of every run after its checkpoint is loaded."""
+    from capcli.envs import make_env
+
+    for env in envs:
+        for size in sizes:
+            try:
+                make_env(env, 1, size)
+            except ValueError as err:
+                raise UserError(f"--sizes {size}: {err}; give {env} team sizes it can hold") from None
+
+
 def sample_teams(env_name: str, split: str, sizes: list[int], n_teams: int, split_seed: int) -> dict[int, Any]:
     from capcli.envs.teams import sample_split
 
@@ -172,17 +185,20 @@ def _checked_checkpoint(run: Any, cfg: Any, device: torch.device) -> tuple[dict,
     return ckpt, digest, identity
 
 
-def _stale(run: Any, path: Path) -> str | None:
-    """Why the episode file ``path`` of ``run`` is not this run's current model's (None: it is, or it cannot
-    be read, which ``_kept`` reports)."""
-    from capcli.store.episodes import read_metadata
-    from capcli.store.identity import episode_file_problem
+def _stale(run: Any, name: str) -> str | None:
+    """Why the episode file ``eval/<name>.mcap`` of ``run`` is not kept: not this run's current model's, or
+    anything else the report would skip it for (the report's own check, ``report.load.read_episode_file``).
+    None: it is kept, or it is cut or corrupt, which ``_kept`` reports (``capcli store repair`` may salvage it)."""
+    from capcli.report.load import read_episode_file
+    from capcli.store.episodes import EpisodeFileError
 
     try:
-        metadata = read_metadata(path)
-    except UserError:
+        _, facts = read_episode_file(run, name)
+    except EpisodeFileError:
         return None
-    return episode_file_problem(run.path, metadata)
+    except Exception as err:  # what the report would name and skip: rewritten, not kept
+        return f"the report would skip it ({err})"
+    return facts["identity_problem"]
 
 
 def _skip_reason(run: Any, options: EvalOptions) -> str | None:
@@ -252,7 +268,7 @@ def evaluate_store(options: EvalOptions) -> int:
             say(f"skip {run.name}: {reason}")
             outcomes.append(Outcome(run.name, "skipped", note=reason))
         elif run.eval_path(options.file_split).exists() and not options.force:
-            if stale := _stale(run, run.eval_path(options.file_split)):
+            if stale := _stale(run, options.file_split):
                 say(f"re-evaluate {run.name}: {run.eval_path(options.file_split)}: {stale}")
                 todo.append(run)
             else:
@@ -266,6 +282,7 @@ def evaluate_store(options: EvalOptions) -> int:
     ):
         raise UserError(f"no finished runs in {options.store} {filters}".rstrip() + "; finish them with `capcli train`")
 
+    _check_buildable(sizes, sorted({run.env for run in todo}))
     # the same teams for every run of an env: sampled once, here, and handed to each run (and worker)
     teams_by_env = {env: sample_teams(env, options.split, sizes, options.teams, options.split_seed)
                     for env in sorted({run.env for run in todo})}

@@ -14,7 +14,8 @@ import torch
 
 from capcli.envs.api import Team
 from capcli.envs.summary import summary_columns
-from capcli.policies import act
+from capcli.errors import UserError
+from capcli.policies.acting import sample_actions
 from capcli.policies.protocol import Actor
 from capcli.store.episodes import EpisodeSteps
 
@@ -68,7 +69,13 @@ def rollout(
     terminated = torch.zeros(B, dtype=torch.bool, device=device)
     running = torch.ones(B, dtype=torch.bool, device=device)
     for t in range(env.max_steps):
-        step_actions = act(actor, obs, team, env.adjacency, greedy=greedy, generator=generator)
+        logits = actor(obs, team, env.adjacency)
+        if not bool(torch.isfinite(logits[running]).all()):  # argmax of NaN is action 0: a score of nothing
+            bad = int((~torch.isfinite(logits)).flatten(1).any(1).logical_and(running).nonzero()[0])
+            raise UserError(f"the actor's action logits are not finite (NaN or Inf) at step {t} of episode {bad} "
+                            f"of the size-{team.size} batch; no episode file was written (training would have "
+                            "failed on this: check the checkpoint and the architecture's forward pass)")
+        step_actions = logits.argmax(-1) if greedy else sample_actions(logits, generator)
         result = env.step(step_actions)
         obs = result.obs
         actions.append(step_actions)

@@ -100,10 +100,12 @@ class Session:
     def place(self, hydra_dir: Path) -> None:
         """Put Hydra's folders (run and sweep) in ``hydra_dir``, for every job composed from now on: set on the
         master and added to its Hydra overrides, which Hydra applies to each job's config."""
-        folders = [f"hydra.run.dir={hydra_dir}", f"hydra.sweep.dir={hydra_dir}"]
+        from capcli.orchestration.output_keys import hydra_quoted, omegaconf_escaped
+
+        folders = [f"hydra.run.dir={hydra_quoted(str(hydra_dir))}", f"hydra.sweep.dir={hydra_quoted(str(hydra_dir))}"]
         with open_dict(self.master.hydra), read_write(self.master.hydra):
-            self.master.hydra.run.dir = str(hydra_dir)
-            self.master.hydra.sweep.dir = str(hydra_dir)
+            self.master.hydra.run.dir = omegaconf_escaped(str(hydra_dir))
+            self.master.hydra.sweep.dir = omegaconf_escaped(str(hydra_dir))
             self.master.hydra.overrides.hydra = [*self.master.hydra.overrides.hydra, *folders]
 
     def compose(self, job: Sequence[str]) -> TrainConfig:

@@ -18,10 +18,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from capcli import stopping
 from capcli.errors import UserError
+from capcli.orchestration.checkpoint_checks import missing_config_problem, unreadable_checkpoint
 from capcli.orchestration.config import checked_train_config
 from capcli.orchestration.progress import TrainProgress
 from capcli.provenance import versions
@@ -217,6 +218,9 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                     _clear_run(run)  # a run that failed before its first checkpoint holds nothing to keep
                     record = {}
                 old_config = run.config() if record and run.config_path.exists() else None
+                if record and old_config is None and (problem := missing_config_problem(run, new_config)):
+                    outcome["error"] = problem
+                    return outcome
             except UserError as err:  # a link, what --force could not clear, a config.yaml that cannot be used
                 outcome["error"] = str(err)
                 return outcome
@@ -234,15 +238,21 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 outcome["error"] = problem
                 return outcome
             if record.get("status") == "done" and extended_from is None:
+                if old_config is None:  # lost, and the checkpoint says this is its config: put it back
+                    write_config(run.path, cfg)
                 outcome.update(status="skipped", steps=record.get("steps", 0),
                                error="already done", **{"return": record.get("return", float("nan"))})
                 return outcome
             resumed = run.latest_checkpoint.exists()
-            if resumed and (problem := _unreadable_checkpoint(run.latest_checkpoint, run, checked_config)):
+            if resumed and (problem := unreadable_checkpoint(run.latest_checkpoint, run, checked_config)) and (
+                    extended_from is None or unreadable_checkpoint(run.latest_checkpoint, run, new_config)):
                 run.write_status("failed", error=problem)
                 outcome["error"] = problem
                 return outcome
-            write_config(run.path, cfg)
+            # an extension's config.yaml is written with its first checkpoint (``_record_checkpoints``): until then
+            # latest.pt is the old budget's, and a run killed in between must still read as the old run
+            if extended_from is None:
+                write_config(run.path, cfg)
             extension: dict[str, Any] = {} if extended_from is None else {"extended_from": extended_from}
             if cfg.sweep_keys:
                 extension["setting"] = setting_of(cfg)
@@ -256,7 +266,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 from capcli import ppo
 
                 result = ppo.train(cfg, run, on_progress=on_progress, should_stop=should_stop,
-                                   callbacks=[_record_checkpoints(run)])
+                                   callbacks=[_record_checkpoints(run, cfg if extended_from is not None else None)])
             except KeyboardInterrupt as err:
                 steps = _checkpointed_steps(run)
                 run.write_status("interrupted", steps=steps, wall_s=time.time() - started)
@@ -264,6 +274,8 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             except Exception as err:  # the run's own failure: record it, let the sweep go on
                 tail = traceback.format_exc(limit=8)
                 message = f"{type(err).__name__}: {err}"
+                if isinstance(err, OSError) and not err.filename:  # a write cut by a full disk names no file
+                    message += f" (while training into {run.path})"
                 run.write_status("failed", error=message, traceback=tail, wall_s=time.time() - started)
                 outcome["error"] = message
                 return outcome
@@ -276,6 +288,8 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                                  error=note)
                 outcome.update(status="interrupted", steps=steps, wall_s=wall, error=note)
                 return outcome
+            if extended_from is not None:
+                write_config(run.path, cfg)  # (written with its checkpoints already; once more, to be sure)
             returned: dict[str, Any] = {"return": result.ep_return_mean}  # a keyword Python reserves
             run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
                              finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **returned)
@@ -289,7 +303,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
         return outcome
 
 
-def _record_checkpoints(run: RunDir) -> Callback:
+def _record_checkpoints(run: RunDir, config: TrainConfig | None = None) -> Callback:
     """The trainer's callback that keeps run.json's ``steps`` at what latest.pt holds (what a resume would start
     from, and what ``capcli runs`` shows of a killed run): run.json is orchestration's, never the trainer's.
     Built here, not at import: importing ``capcli.ppo`` loads torch, which ``capcli train --cfg`` never does."""
@@ -297,6 +311,8 @@ def _record_checkpoints(run: RunDir) -> Callback:
 
     class RecordCheckpoints(Callback):
         def on_checkpoint(self, info: TrainInfo) -> None:
+            if config is not None:  # an extension: its config.yaml goes with its first checkpoint
+                write_config(run.path, config)
             run.write_status("running", steps=info.steps, updates=info.updates)
 
     return RecordCheckpoints()
@@ -308,30 +324,6 @@ def _checkpointed_steps(run: RunDir) -> int:
     except UserError:
         return 0
     return steps if run.latest_checkpoint.exists() else 0
-
-
-def _unreadable_checkpoint(path: Path, run: RunDir, config: dict[str, Any]) -> str:
-    """'' if ``path`` matches its checksum, loads as a state dict and is this run's (its identity names the run
-    folder and ``config``), else why not (the run is failed, never silently retrained or resumed from another
-    run's weights)."""
-    import io
-
-    import torch
-
-    from capcli.store.checksum import CorruptCheckpointError, read_verified
-    from capcli.store.identity import checkpoint_identity, checkpoint_mismatch, folder_identity
-
-    try:
-        data, _ = read_verified(path)
-    except CorruptCheckpointError as err:
-        return str(err)
-    try:
-        ckpt = torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
-        identity = checkpoint_identity(ckpt)
-    except Exception as err:
-        return (f"checkpoint {path} cannot be read ({type(err).__name__}: {str(err)[:120]}); delete it to "
-                "restart the run from scratch, or retrain with --force")
-    return checkpoint_mismatch(path, identity, folder_identity(run, config)) or ""
 
 
 def _launcher_target() -> str:
@@ -351,7 +343,10 @@ def train_job(cfg: DictConfig) -> dict[str, Any]:
     SIGTERM (to this process, or to the sweep's parent, which writes the sweep's stop file) stops the run at
     its next update boundary with a checkpoint (``stopping``); a job that starts after it trains nothing. A
     joblib worker also stops when the ``capcli train`` that started it is gone."""
-    result_path = Path(HydraConfig.get().runtime.output_dir) / "result.json"
+    # as Hydra stored it, unresolved: Hydra assigns the folder's resolved path to this key, so a store path with
+    # ${...} in it would be interpolated a second time here (and the result land outside the store)
+    runtime = OmegaConf.to_container(HydraConfig.get().runtime, resolve=False)
+    result_path = Path(str(runtime["output_dir"] if isinstance(runtime, dict) else "")) / "result.json"
     stop_file = Path(str(HydraConfig.get().sweep.dir)) / stopping.STOP_FILE
     in_worker = "JoblibLauncher" in _launcher_target()
     with stopping.deferred(watch=stop_file, parent=os.getppid() if in_worker else None, keep=in_worker):

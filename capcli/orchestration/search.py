@@ -219,8 +219,15 @@ def search_command(hydra: Any, task: Sequence[Override], flags: Sequence[str], o
     folder.mkdir(parents=True, exist_ok=True)
     storage = str(sweeper.get("storage") or f"sqlite:///{(folder / STORAGE_FILE).resolve()}")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(study_name=name, storage=storage, sampler=_sampler(sweeper, name, storage),
-                                direction=direction, load_if_exists=True)
+    try:
+        study = optuna.create_study(study_name=name, storage=storage, sampler=_sampler(sweeper, name, storage),
+                                    direction=direction, load_if_exists=True)
+    except Exception as err:  # a cut, overwritten or zeroed optuna.db, or a folder in its place (SQLAlchemy's)
+        if not type(err).__module__.startswith("sqlalchemy"):
+            raise
+        raise UserError(f"the search's storage {storage} cannot be read as an Optuna study database ("
+                        f"{str(getattr(err, 'orig', None) or err).splitlines()[0][:160]}); move it away to start this "
+                        "experiment's searches afresh, or put back a copy") from None
     held = study.user_attrs.get("capcli")
     if held is None:
         study.set_user_attr("capcli", identity)

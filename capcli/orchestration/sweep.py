@@ -16,6 +16,7 @@ from hydra.core.override_parser.types import Override
 from capcli import stopping
 from capcli.errors import UserError
 from capcli.orchestration.launch import finish, hydra_dir_for, launch_jobs, open_folder, probe
+from capcli.orchestration.output_keys import check_folder_lengths, check_output_keys
 from capcli.orchestration.run import (  # noqa: F401 (re-exported: what tests and older code import from here)
     _IN_PROCESS_RESULTS,
     IDENTITY_KEYS,
@@ -77,6 +78,7 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
     task = [o for o in parsed if not o.is_hydra_override()]
     flags = (["force=true"] if force else []) + (["extend=true"] if extend else [])
     with launch.session(overrides, train_job) as hydra:
+        check_output_keys(parsed, hydra.master)
         hydra_dir = hydra_dir_for(str(hydra.master.store.root))
         hydra.place(hydra_dir)
         if search.is_search(hydra):
@@ -85,6 +87,8 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
             flags.append(f"sweep_keys=[{','.join(keys)}]")
         jobs = [job + flags for job in launch.grid(task)]
         composed = [hydra.compose(job) for job in jobs]  # every job composed (and checked) before any runs
+        for cfg in composed:
+            check_folder_lengths(cfg)
         multirun = multirun or any(o.is_sweep_override() for o in task)
         done = [done_outcome(cfg) for cfg in composed]
         to_run = [(job, cfg) for job, cfg, outcome in zip(jobs, composed, done) if outcome is None]

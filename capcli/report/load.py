@@ -47,7 +47,6 @@ from capcli.store.training_log import read_training_log
 log = logging.getLogger("capcli.report")
 
 
-
 @dataclass
 class StoreData:
     store: Path
@@ -93,12 +92,35 @@ def load_store(store: Path, experiment: str, variants: bool = False) -> StoreDat
     other env settings (``eval/<split>@comm_radius=R.mcap``), as splits of their own; else they are noted."""
     runs = find_runs(store, experiment=experiment)
     data = StoreData(store, experiment, runs, pd.DataFrame(), pd.DataFrame())
+    runs = data.runs = [run for run in runs if not _not_its_folder(run, data)]
     data.missing += _missing_runs(runs)
     data.episodes = _read_episode_files(runs, data, variants)
     data.curves = _read_curves(runs, data)
     data.setups = _read_setups(runs, data)
     data.status = {run.name: run.status for run in runs}
     return data
+
+
+def _not_its_folder(run: RunDir, data: StoreData) -> bool:
+    """True (and a warning naming it) when a run's config.yaml names another run than its folder: a copied
+    folder (``cp -a seed_0 seed_7``) would count its source twice, in the curves, the setup and the seeds."""
+    try:
+        config = run.config()
+    except Exception:  # a config.yaml that cannot be read is refused by name later (``read_config``)
+        return False
+    said = {"experiment": (config.get("experiment") or {}).get("name"), "env": (config.get("env") or {}).get("name"),
+            "arch": (config.get("arch") or {}).get("name"), "seed": config.get("seed")}
+    folder = {"experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": run.seed}
+    differs = [k for k in folder if said[k] is not None and str(said[k]) != str(folder[k])]
+    if not differs:
+        return False
+    message = (f"skipped run folder {run.path}: its config.yaml is run {said['experiment']}/{said['env']}/"
+               f"{said['arch']}/seed_{said['seed']}, not this folder's (they differ in {', '.join(differs)}; a copied "
+               "folder?), so it counts nowhere in this report; remove it, or retrain it there with `capcli train "
+               "... --force`")
+    log.warning(message)
+    data.warnings.append(message)
+    return True
 
 
 def _missing_runs(runs: list[RunDir]) -> list[str]:
@@ -175,21 +197,49 @@ def _map(fn, jobs: list) -> list:
 
 def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
     """One file -> ("ok", Arrow table) or ("error", message); runs in a worker process."""
-    run, split = job
-    path = run.eval_path(split)
     try:
-        table = read_episode_table(path)
-        metadata = read_metadata(path)
-        settings = eval_settings(metadata)
-        table = _with_identity(table, run, split) if table.num_rows else table
-        per_size = (pc.value_counts(table["team_size"]).to_pylist() if table.num_rows else [])
-        facts = {"episodes": table.num_rows, "expected": expected_episodes(metadata),
-                 "repaired_from": metadata.get("repaired_from") or None,
-                 "identity_problem": episode_file_problem(run.path, metadata) or _variant_problem(split, metadata),
-                 "per_size": {int(v["values"]): int(v["counts"]) for v in per_size}}
-        return "ok", (table, {**settings, **facts})
+        return "ok", read_episode_file(*job)
     except Exception as err:  # any failure of one file is that file's, named
         return "error", f"{type(err).__name__}: {err}"
+
+
+def read_episode_file(run: RunDir, split: str) -> tuple[pa.Table, dict]:
+    """The episode file ``eval/<split>.mcap`` of ``run`` as the report reads it: (its rows, its settings and
+    facts). Raises on whatever the report skips it for; ``capcli evaluate`` asks the same before keeping it."""
+    path = run.eval_path(split)
+    table = read_episode_table(path)
+    metadata = read_metadata(path)
+    settings = eval_settings(metadata)
+    table = _with_identity(table, run, split) if table.num_rows else table
+    if problem := _non_finite(table):
+        raise ValueError(f"{problem}, and a score that is not a number cannot be averaged: re-evaluate the run "
+                         "with `capcli evaluate --force`")
+    per_size = (pc.value_counts(table["team_size"]).to_pylist() if table.num_rows else [])
+    facts = {"episodes": table.num_rows, "expected": expected_episodes(metadata),
+             "repaired_from": metadata.get("repaired_from") or None,
+             "identity_problem": episode_file_problem(run.path, metadata) or _variant_problem(split, metadata),
+             "per_size": {int(v["values"]): int(v["counts"]) for v in per_size}}
+    return table, {**settings, **facts}
+
+
+def _non_finite(table: pa.Table) -> str | None:
+    """Where the first NaN or infinite value of a metric is ("episode 3: return is nan"), or None. A NaN would
+    drop out of a mean without a word, and an infinity break the statistics (issue 29 §9)."""
+    for name in table.column_names:
+        column = table[name].combine_chunks()
+        rows = None
+        if pa.types.is_list(column.type) or pa.types.is_large_list(column.type):
+            rows, column = pc.list_parent_indices(column), pc.list_flatten(column)
+        if not pa.types.is_floating(column.type) or len(column) == 0:
+            continue
+        bad = pc.fill_null(pc.invert(pc.is_finite(column)), False)
+        if not pc.any(bad).as_py():
+            continue
+        at = int(pc.index(bad, True).as_py())
+        row = int(rows[at].as_py()) if rows is not None else at
+        episode = table["episode_index"][row].as_py() if "episode_index" in table.column_names else row
+        return f"episode {episode}: {name} is {column[at].as_py()}"
+    return None
 
 
 def _variant_problem(name: str, metadata: dict) -> str | None:

@@ -194,7 +194,9 @@ class RunDir:
         return self.train_dir / PROGRESS_CSV
 
     def eval_path(self, split: str) -> Path:
-        """``eval/<split>.mcap``; ``split`` may carry an evaluation variant (``eval_name``)."""
+        """``eval/<split>.mcap``; ``split`` may carry an evaluation variant (``eval_name``). A name, never a path."""
+        if "/" in split or split.startswith(".") or "\0" in split:
+            raise ValueError(f"{split!r} is not a split's name (a path part cannot name an episode file)")
         return self.eval_dir / f"{split}.mcap"
 
     def eval_variants(self, split: str) -> list[str]:

@@ -3,6 +3,7 @@ conftest.py builds once and each test breaks a copy of, and the ways to break it
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -81,6 +82,35 @@ def flip_episode_bit(path: Path) -> int:
     raw[offset] ^= 0x01
     path.write_bytes(bytes(raw))
     return offset
+
+
+def rewrite_episode_file(path: Path, metadata: dict[str, str] | None = None, summary=None) -> None:
+    """Rewrite an episode file record by record: metadata strings replaced by ``metadata``, each /episode
+    summary passed through ``summary`` (a function of the decoded dict): valid CRCs, hostile content."""
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    with open(path, "rb") as f:
+        records = list(StreamReader(f).records)
+    channels = {r.id: r for r in records if isinstance(r, Channel)}  # the summary section repeats them
+    episode = next(c.id for c in channels.values() if c.topic == "/episode")
+    with open(path, "wb") as f:
+        writer = Writer(f, compression=CompressionType.ZSTD)
+        writer.start()
+        unique = {r.id: r for r in records if isinstance(r, Schema)}
+        schemas = {i: writer.register_schema(r.name, r.encoding, r.data) for i, r in unique.items()}
+        ids = {c.id: writer.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0), c.metadata)
+               for c in channels.values()}
+        for r in records:
+            if isinstance(r, Metadata):
+                writer.add_metadata(r.name, {**r.metadata, **(metadata or {})})
+            elif isinstance(r, Message):
+                data = r.data
+                if r.channel_id == episode and summary is not None:
+                    data = json.dumps(summary(json.loads(data))).encode()
+                writer.add_message(ids[r.channel_id], r.log_time, data, r.publish_time, r.sequence)
+        writer.finish()
 
 
 def no_traceback(result) -> None:

@@ -19,6 +19,7 @@ from faults_common import (
     evaluate,
     flat_text,
     no_traceback,
+    rewrite_episode_file,
     the_run,
     train_in_process,
 )
@@ -178,42 +179,13 @@ def test_a_training_log_cut_mid_line_drops_the_line_and_says_so(store):
 # --- hostile episode files (issue 18 §5) ------------------------------------------------------
 
 
-def _rewrite_episode_file(path: Path, metadata: dict[str, str] | None = None, summary=None) -> None:
-    """Rewrite an episode file record by record: metadata strings replaced by ``metadata``, each /episode
-    summary passed through ``summary`` (a function of the decoded dict): valid CRCs, hostile content."""
-    from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
-    from mcap.writer import CompressionType, Writer
-
-    with open(path, "rb") as f:
-        records = list(StreamReader(f).records)
-    channels = {r.id: r for r in records if isinstance(r, Channel)}  # the summary section repeats them
-    episode = next(c.id for c in channels.values() if c.topic == "/episode")
-    with open(path, "wb") as f:
-        writer = Writer(f, compression=CompressionType.ZSTD)
-        writer.start()
-        unique = {r.id: r for r in records if isinstance(r, Schema)}
-        schemas = {i: writer.register_schema(r.name, r.encoding, r.data) for i, r in unique.items()}
-        ids = {c.id: writer.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0), c.metadata)
-               for c in channels.values()}
-        for r in records:
-            if isinstance(r, Metadata):
-                writer.add_metadata(r.name, {**r.metadata, **(metadata or {})})
-            elif isinstance(r, Message):
-                data = r.data
-                if r.channel_id == episode and summary is not None:
-                    data = json.dumps(summary(json.loads(data))).encode()
-                writer.add_message(ids[r.channel_id], r.log_time, data, r.publish_time, r.sequence)
-        writer.finish()
-
-
 def test_an_episode_file_with_a_text_return_is_skipped_by_name(store, tmp_path):
     """One file whose /episode.return is a string (valid CRCs) made the whole report fail on an Arrow type."""
     run = the_run(store)
     result = cli("evaluate", "--store", str(store), "--split", "train", "--teams", "2", "--episodes", "2")
     assert result.exit_code == 0, result.output
     hostile = run.eval_path(SPLIT)
-    _rewrite_episode_file(hostile, summary=lambda s: {**s, "return": "abc"} if s["episode_index"] == 1 else s)
+    rewrite_episode_file(hostile, summary=lambda s: {**s, "return": "abc"} if s["episode_index"] == 1 else s)
     out = tmp_path / "report"
     report = cli("report", "--store", str(store), "--out", str(out))
     assert report.exit_code == 0, report.output
@@ -238,7 +210,7 @@ def test_replay_and_store_repair_on_hostile_metadata(store, tmp_path, case):
     metadata, summary, why = HOSTILE_METADATA[case]
     run = the_run(store)
     path = run.eval_path(SPLIT)
-    _rewrite_episode_file(path, metadata, summary)
+    rewrite_episode_file(path, metadata, summary)
     out = tmp_path / "episode.png"
     result = cli("replay", str(run.path), "--split", SPLIT, "--out", str(out))
     assert result.exit_code == 2 and why.replace(" ", "") in flat_text(result.output), result.output

@@ -166,9 +166,13 @@ class EpisodeWriter:
     def abort(self) -> None:
         if self._closed:
             return
-        self._file.close()
-        self._tmp.unlink(missing_ok=True)
         self._closed = True
+        try:
+            self._file.close()  # flushes: on a full disk this raises, and the file must still go
+        except OSError:
+            pass
+        finally:
+            self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> EpisodeWriter:
         return self
