@@ -48,13 +48,13 @@ DEFAULT_RUNS = Path(__file__).with_name("calibration_runs.csv")
 WILSON_Z = 1.96
 
 
-def wilson(rate: float, trials: int) -> tuple[float, float]:
-    """Wilson's 95% interval of a rate observed over ``trials`` trials."""
+def wilson(rate: float, trials: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """Wilson's interval of a rate observed over ``trials`` trials (95% at the default ``z``)."""
     if trials == 0:
         return 0.0, 1.0
-    z2 = WILSON_Z**2
+    z2 = z**2
     centre = (rate + z2 / (2 * trials)) / (1 + z2 / trials)
-    half = WILSON_Z * np.sqrt(rate * (1 - rate) / trials + z2 / (4 * trials**2)) / (1 + z2 / trials)
+    half = z * np.sqrt(rate * (1 - rate) / trials + z2 / (4 * trials**2)) / (1 + z2 / trials)
     return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
@@ -78,6 +78,9 @@ class Calibration:
     """Both false rates are consistent with at most 0.05: each Wilson interval reaches down to 0.05 or below."""
     boundary_check: str = ""
     """boundary: the check on its boundary in the row's worst case."""
+    boundary_checks: int = 0
+    """boundary: how many checks took their turn; the worst's intervals are simultaneous over them (Bonferroni),
+    since the largest of k estimates is biased upwards by the selection."""
 
 
 class RunTable:
@@ -257,17 +260,20 @@ def _verdicts(claim: engine.Claim, table: RunTable, means: dict, seeds: int, tri
 
 
 def _row(claim: engine.Claim, seeds: int, effect: str, trials: int, rate: dict[str, float],
-         boundary: str = "") -> Calibration:
+         boundary: str = "", checks: int = 1) -> Calibration:
+    from scipy.stats import norm
+
     truth = _truth(claim, effect)
     false_holds = rate[engine.HOLDS] if truth in ("false", "boundary") else 0.0
     false_fails = rate[engine.FAILS] if truth in ("true", "boundary") else 0.0
-    ci_h, ci_f = wilson(false_holds, trials), wilson(false_fails, trials)
+    z = float(norm.ppf(1 - (1 - 0.95) / 2 / checks))  # 95% for one row, simultaneous over ``checks`` rows
+    ci_h, ci_f = wilson(false_holds, trials, z), wilson(false_fails, trials, z)
     return Calibration(
         claim=claim.key, seeds=seeds, effect=effect, trials=trials, truth=truth, holds=rate[engine.HOLDS],
         does_not_hold=rate[engine.FAILS], inconclusive=rate[engine.INCONCLUSIVE], false_holds=false_holds,
         false_does_not_hold=false_fails, decided=1.0 - rate[engine.INCONCLUSIVE], false_holds_ci=ci_h,
         false_does_not_hold_ci=ci_f, within_level=ci_h[0] <= engine.ALPHA and ci_f[0] <= engine.ALPHA,
-        boundary_check=boundary,
+        boundary_check=boundary, boundary_checks=checks if effect == "boundary" else 0,
     )
 
 
@@ -283,13 +289,13 @@ def calibrate_claim(claim: engine.Claim, table: RunTable, seeds: int, effect: st
         means = true_means(claim, table, effect)
         assert means is not None  # only a boundary can contradict the other checks
         return _row(claim, seeds, effect, trials, _verdicts(claim, table, means, seeds, trials, rng, draw))
-    rows = []
+    rates = []
     for check in claim.checks:  # each check takes its turn on the boundary; the claim's row is the worst
         means = true_means(claim, table, effect, check)
         if means is not None:
-            rows.append(_row(claim, seeds, effect, trials, _verdicts(claim, table, means, seeds, trials, rng, draw),
-                             check.describe()))
-    return max(rows, key=lambda r: (max(r.false_holds, r.false_does_not_hold), r.false_holds))
+            rates.append((check, _verdicts(claim, table, means, seeds, trials, rng, draw)))
+    worst, rate = max(rates, key=lambda cr: (max(cr[1][engine.HOLDS], cr[1][engine.FAILS]), cr[1][engine.HOLDS]))
+    return _row(claim, seeds, effect, trials, rate, worst.describe(), len(rates))
 
 
 def calibrate(seeds: list[int], trials: int, effects: list[str], table: RunTable | None = None,
@@ -329,8 +335,10 @@ def render(results: list[Calibration]) -> str:
                      f"| {'yes' if r.within_level else '**no**'} | {r.boundary_check} |")
     trials = {r.trials for r in results}
     if trials:
-        lines += ["", f"{max(trials)} trials per row (boundary: per check on its boundary). Each false rate has "
-                  "its Wilson 95% interval; 'at level' = both intervals reach 0.05 or below."]
+        lines += ["", f"{max(trials)} trials per row (boundary: per check on its boundary, each check of the claim "
+                  "in turn; the row is the worst check). Each false rate has its Wilson 95% interval, simultaneous "
+                  "over a boundary row's checks (Bonferroni: the largest of k estimates is biased upwards); "
+                  "'at level' = both intervals reach 0.05 or below."]
     return "\n".join(lines)
 
 
