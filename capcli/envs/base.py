@@ -18,7 +18,7 @@ import torch
 
 from capcli.envs import _rng
 from capcli.envs.api import NUM_ACTIONS, POOL_SIZE, StepResult, Team
-from capcli.specs import EnvSpec
+from capcli.specs import EnvSpec, resolve
 
 VARIANTS = ("paper", "reference", "per_unit")
 OPTIONS = ("comm_radius", "safety", "eval_penalty", "env_offset")
@@ -148,8 +148,6 @@ class BaseEnv:
     def __init__(self, num_envs: int, team_size: int, *, spec: EnvSpec | str | None = None, variant: str = "",
                  seed: int = 0, device: torch.device | str = "cpu", comm_radius: float | None = None,
                  safety: bool = True, eval_penalty: bool = False, env_offset: int = 0) -> None:
-        from capcli.envs.checks import spec_for
-
         self.spec = spec_for(type(self), spec)
         self.name, self.cap_dim, self.max_steps = self.spec.name, self.spec.cap_dim, self.spec.episode_steps
         self.variants = self.spec.variants
@@ -397,3 +395,24 @@ class BaseEnv:
         self._env_index = torch.arange(self.env_offset, self.env_offset + self.num_envs, device=self.device)
         self.refresh()
 
+
+def spec_for(cls: type, spec: EnvSpec | str | None) -> EnvSpec:
+    """The spec an env is built for: the one given (or named), else the registry's one whose env_class is ``cls``."""
+    from capcli import registry
+
+    if isinstance(spec, EnvSpec):
+        return spec
+    if isinstance(spec, str):
+        return registry.get_env(spec)
+    found = []
+    for candidate in registry.envs(installed=False).values():
+        try:
+            if resolve(candidate.env_class) is cls:
+                found.append(candidate)
+        except Exception:  # another plugin's class that does not import is not this one
+            continue
+    if len(found) != 1:
+        names = [s.name for s in found]
+        raise ValueError(f"{cls.__name__}: {'no registered env spec' if not found else f'the specs {names}'} "
+                         "name it as env_class; build it with spec=<EnvSpec or name> (make_env does)")
+    return found[0]

@@ -87,25 +87,3 @@ def built_env(spec: EnvSpec, num_envs: int, team_size: int, **kwargs: Any) -> An
         raise UserError(f"{who}: its first team has {team_width} capability dims, but its field capabilities names "
                         f"{spec.cap_dim}: {spec.capabilities}")
     return env
-
-
-def spec_for(cls: type, spec: EnvSpec | str | None) -> EnvSpec:
-    """The spec an env is built for: the one given (or named), else the registry's one whose env_class is ``cls``."""
-    from capcli import registry
-
-    if isinstance(spec, EnvSpec):
-        return spec
-    if isinstance(spec, str):
-        return registry.get_env(spec)
-    found = []
-    for candidate in registry.envs(installed=False).values():
-        try:
-            if resolve(candidate.env_class) is cls:
-                found.append(candidate)
-        except Exception:  # another plugin's class that does not import is not this one
-            continue
-    if len(found) != 1:
-        names = [s.name for s in found]
-        raise ValueError(f"{cls.__name__}: {'no registered env spec' if not found else f'the specs {names}'} "
-                         "name it as env_class; build it with spec=<EnvSpec or name> (make_env does)")
-    return found[0]
