@@ -14,7 +14,19 @@ from typer.core import TyperCommand, TyperOption
 
 from capcli import __version__
 from capcli.cli_bench import bench_app
-from capcli.cli_parts import _csv_ints, checked_store, stops_cleanly, user_errors
+from capcli.cli_parts import (
+    CFG_PARTS,
+    DRAWS,
+    SCENES,
+    _csv_ints,
+    checked_store,
+    choice,
+    command_line,
+    device_option,
+    split_option,
+    stops_cleanly,
+    user_errors,
+)
 from capcli.errors import UserError
 
 # Typer 0.29 shows every bool option with a type (`--force <bool>`, even `--help <bool>`); a flag takes
@@ -23,11 +35,13 @@ _display_type = TyperOption.display_type_rich
 # (a patch of Typer's own method, on purpose: the one type: ignore of its kind)
 TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else _display_type(self, ctx)  # type: ignore[method-assign]
 
+HELP = {"help_option_names": ["-h", "--help"]}
+
 app = typer.Typer(
     help="Train, evaluate and report heterogeneous multi-robot policies (capability awareness & communication).",
     no_args_is_help=True,
-    add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings=HELP,  # inherited by every sub-command and group below
 )
 store_app = typer.Typer(help="Maintenance of the result store.", no_args_is_help=True)
 export_app = typer.Typer(help="The store's runs in other tools (the store stays the source of truth).",
@@ -117,7 +131,8 @@ def train(
                                help="Retrain runs that are done, failed or corrupt from scratch."),
     extend: bool = typer.Option(False, "--extend",
                                 help="Continue runs to a larger algo.total_steps from their last checkpoint."),
-    cfg: Optional[str] = typer.Option(None, "--cfg", help="Print the composed config (job, hydra or all) and exit."),
+    cfg: Optional[str] = choice("--cfg", CFG_PARTS, default=None,
+                                help="Print the composed config (job, hydra or all) and exit."),
     store: Optional[Path] = typer.Option(None, "--store", help="Root of the result store (same as store.root=PATH)."),
     config_dir: Optional[Path] = typer.Option(
         None, "--config-dir",
@@ -125,7 +140,7 @@ def train(
     ),
     objective: Optional[str] = typer.Option(
         None, "--objective", metavar="train/METRIC",
-        help="What a search (hydra/sweeper=optuna, extra capcli[tune]) optimises: the training log's last value "
+        help="What a search (hydra/sweeper=optuna, extra capcli\\[tune]) optimises: the training log's last value "
              "of an episode metric (default train/return).",
     ),
 ) -> None:
@@ -136,13 +151,15 @@ def train(
         with stopping.raising():  # SIGTERM: jobs checkpoint at their next update boundary, then exit 143
             from capcli.orchestration.sweep import train_command
 
+            command = command_line(overrides or [], {"-m": multirun, "--force": force, "--extend": extend,
+                                    "--store": store, "--config-dir": config_dir, "--objective": objective})
             overrides = _store_override(list(overrides or []), store)
             if config_dir is not None:
                 from capcli.orchestration.config import user_config_override
 
                 overrides.append(user_config_override(config_dir))
             code = train_command(overrides, multirun=multirun, force=force, cfg_only=cfg, extend=extend,
-                                 objective=objective)
+                                 objective=objective, command=command)
     except KeyboardInterrupt as err:  # one line, no traceback (TrainInterrupted says at which step)
         message = str(err) if str(err) else "interrupted; run the same command again to resume"
         if isinstance(err, stopping.Terminated) and str(err) in ("stopped by SIGTERM", "interrupted"):
@@ -155,11 +172,13 @@ def train(
 
 @app.command()
 @user_errors
-def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store.")) -> None:
-    """The store as a table: experiment, env, arch, seed, status, steps, last return, updated."""
+def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
+         as_json: bool = typer.Option(False, "--json", help="One JSON object per run (for scripts).")) -> None:
+    """The store as a table: experiment, env, arch, seed, status, steps, last return, updated (plain columns when
+    piped)."""
     from capcli.store.listing import print_runs
 
-    print_runs(checked_store(store))
+    print_runs(checked_store(store), as_json=as_json)
 
 
 # --- evaluate / replay / store -----------------------------------------------------------
@@ -170,8 +189,7 @@ def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the r
                "again to finish")
 @user_errors
 def evaluate(
-    split: str = typer.Option(..., "--split", help="train, new-teams, new-robots or large-teams; a comma list, "
-                              "or all (the four, in that order)."),
+    split: str = split_option(help="One split, a comma list of them, or all (the four, in that order)."),
     store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
     experiment: Optional[str] = typer.Option(None, "--experiment", help="Only this experiment."),
     env: Optional[str] = typer.Option(None, "--env", help="Only this env (hsn, hmt)."),
@@ -181,14 +199,15 @@ def evaluate(
     episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes per team."),
     split_seed: int = typer.Option(2023, "--split-seed", help="Seed of the split's teams (same for every run)."),
     stochastic: bool = typer.Option(False, "--stochastic", help="Sample actions instead of greedy."),
-    scene: str = typer.Option("first", "--scene", help="Foxglove scene for: first (episode of each team), all, none."),
-    steps: str = typer.Option("all", "--steps", help="Per-step /state for: all episodes, first (of each team), none. "
-                              "Summaries are always complete; first writes ~10x faster."),
+    scene: str = choice("--scene", SCENES, default="first",
+                        help="Foxglove scene for: first (episode of each team), all, none."),
+    steps: str = choice("--steps", SCENES, default="all", help="Per-step /state for: all episodes, first (of each "
+                        "team), none. Summaries are always complete; first writes ~10x faster."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing episode files."),
     comm_radius: Optional[str] = typer.Option(
         None, "--comm-radius", help="Evaluate at this communication radius (m, or 'full') instead of each run's own, "
         "into eval/<split>@comm_radius=R.mcap; `report --compare` shows it beside the split."),
-    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:<index> or auto (CUDA where there is one)."),
+    device: str = device_option(help="Where it runs (auto: CUDA where there is one)."),
     jobs: int = typer.Option(1, "--jobs", min=1, help="Runs evaluated at a time, one process each (one per core)."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
@@ -216,7 +235,8 @@ def evaluate(
 @user_errors
 def replay(
     run_dir: Path = typer.Argument(..., help="A run folder (STORE/<experiment>/<env>/<arch>/seed_<k>)."),
-    split: str = typer.Option(..., "--split", help="Which eval/<split>.mcap to read."),
+    split: str = typer.Option(..., "--split", metavar="<train|new-teams|new-robots|large-teams>[@VARIANT]",
+                              help="Which eval/<split>.mcap to read."),
     episode: int = typer.Option(0, "--episode", help="Episode number in the file (0-based)."),
     out: Path = typer.Option(..., "--out", help="Output image: .png (final frame + trails) or .gif (animation)."),
 ) -> None:
@@ -253,7 +273,7 @@ def export_mlflow(
         help="Any MLflow tracking URI (default: sqlite under each experiment's folder, STORE/<experiment>/mlflow/)."),
 ) -> None:
     """Each run as an MLflow run (params: the config; metrics: the training log and the evaluation summaries),
-    one MLflow experiment per capcli experiment; re-runnable: unchanged runs are left alone (extra capcli[mlflow])."""
+    one MLflow experiment per capcli experiment; re-runnable: unchanged runs are left alone (extra capcli\\[mlflow])."""
     from collections import Counter
 
     from capcli.report.mlflow_export import default_uri, export_store
@@ -360,13 +380,14 @@ def report(
 def report_calibrate(
     seeds: str = typer.Option("3", "--seeds", help="Seeds per arch, or a comma list (3,5,10)."),
     trials: int = typer.Option(200, "--trials", min=1, help="Simulated studies per claim and setting."),
-    effect: str = typer.Option("null", "--effect", help="null, boundary or paper, or a comma list of them."),
+    effect: str = typer.Option("null", "--effect", metavar="<null|boundary|paper>,...",
+                               help="null, boundary or paper, or a comma list of them."),
     claims: Optional[str] = typer.Option(None, "--claims", help="Only these claims, e.g. C2,C5 (default: all)."),
     summary: Optional[Path] = typer.Option(
         None, "--summary", help="A report's run_scores.csv (or its report folder) whose runs to resample "
         "(default: the converged reproduction's)."
     ),
-    draw: str = typer.Option("gaussian", "--draw", help="gaussian (each arch's run covariance) or resample "
+    draw: str = choice("--draw", DRAWS, default="gaussian", help="gaussian (each arch's run covariance) or resample "
                              "(its runs' residual vectors)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object per claim and setting."),
 ) -> None:

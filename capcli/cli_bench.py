@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from capcli.cli_parts import _csv_ints, user_errors
+from capcli.cli_parts import _csv_ints, device_option, user_errors
 
 bench_app = typer.Typer(help="Benchmarks (throughput, time to a trained team, a study's wall time, the race).",
                         no_args_is_help=True)
@@ -24,8 +24,8 @@ def bench_env(
     quick: bool = typer.Option(False, "--quick",
                                help="A reading in about 10 s: one thread, batch sizes 1 and 1024."),
     vs_vmas: bool = typer.Option(False, "--vs-vmas", help="HSN and HMT against VMAS navigation (4 agents) at "
-                                 "each batch size, 1 thread, with the ratios (extra capcli[vmas])."),
-    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:<index> or auto (CUDA where there is one)."),
+                                 "each batch size, 1 thread, with the ratios (extra capcli\\[vmas])."),
+    device: str = device_option(help="Where it runs (auto: CUDA where there is one)."),
 ) -> None:
     """Env steps per second with random actions, per env and batch size (says up front how long it runs)."""
     from capcli.bench.env import BATCH_SIZES, QUICK, run_env_bench

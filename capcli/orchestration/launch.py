@@ -36,7 +36,7 @@ from omegaconf.errors import OmegaConfBaseException
 from capcli import stopping
 from capcli.errors import UserError
 from capcli.orchestration.config import _user_dirs, checked_train_config, conf_dir, describe_config_error
-from capcli.orchestration.run import _IN_PROCESS_RESULTS
+from capcli.orchestration.run import _IN_PROCESS_RESULTS, COMMAND_VARIABLE
 from capcli.schema import TrainConfig
 
 CONFIG_NAME = "config"
@@ -108,6 +108,18 @@ class Session:
             self.master.hydra.sweep.dir = omegaconf_escaped(str(hydra_dir))
             self.master.hydra.overrides.hydra = [*self.master.hydra.overrides.hydra, *folders]
 
+    def record_command(self, command: str) -> None:
+        """``command`` in each job's environment (``COMMAND_VARIABLE``), under every launcher alike: Hydra's
+        ``hydra.job.env_set`` travels with the job's config into a joblib, Slurm or Ray worker."""
+        from capcli.orchestration.output_keys import hydra_quoted, omegaconf_escaped
+
+        if not command:
+            return
+        with open_dict(self.master.hydra), read_write(self.master.hydra):
+            self.master.hydra.job.env_set[COMMAND_VARIABLE] = omegaconf_escaped(command)
+            self.master.hydra.overrides.hydra = [*self.master.hydra.overrides.hydra,
+                                                 f"++hydra.job.env_set.{COMMAND_VARIABLE}={hydra_quoted(command)}"]
+
     def compose(self, job: Sequence[str]) -> TrainConfig:
         """Compose one job (``UserError`` naming a bad override), keep its config for the launcher, return it typed."""
         try:
@@ -142,6 +154,11 @@ class Session:
 
     def show(self, overrides: Sequence[str], what: str) -> None:
         """``capcli train --cfg job|hydra|all``: the composed config as Hydra prints it (the job's resolved)."""
+        if what != "job":  # Hydra's default (outputs/${now:...}) is not where a run of capcli writes: say where it does
+            print("# capcli writes each run to STORE/<experiment>/<env>/<arch>/seed_<k> and Hydra's job folders to\n"
+                  "# STORE/.hydra/<time>_<pid>_<token> (hydra.run.dir, hydra.sweep.dir); STORE: --store or store.root")
+            folder = "'${store.root}/.hydra/<time>_<pid>_<token>'"
+            overrides = [*overrides, f"hydra.run.dir={folder}", f"hydra.sweep.dir={folder}"]
         try:
             self.app.show_cfg(config_name=CONFIG_NAME, overrides=list(overrides), cfg_type=what, package=None,
                               resolve=what == "job")

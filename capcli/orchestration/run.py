@@ -27,7 +27,7 @@ from capcli.orchestration.config import checked_train_config
 from capcli.orchestration.progress import TrainProgress
 from capcli.provenance import versions
 from capcli.schema import TrainConfig, incidental_paths
-from capcli.store.atomic import atomic_write_json
+from capcli.store.atomic import atomic_write_json, atomic_write_text
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
 
 if TYPE_CHECKING:
@@ -185,8 +185,28 @@ def done_outcome(cfg: TrainConfig) -> dict[str, Any] | None:
             "return": record.get("return", float("nan")), "wall_s": 0.0, "error": "already done"}
 
 
+COMMAND_VARIABLE = "CAPCLI_COMMAND"
+"""The environment variable that hands a job the ``capcli train`` command line that launched it."""
+
+
+def _invocation() -> dict[str, Any]:
+    """What made this job: the command line and the job's own overrides, as Hydra's ``overrides.yaml`` holds them."""
+    overrides = [str(o) for o in HydraConfig.get().overrides.task]
+    return {"command": os.environ.get(COMMAND_VARIABLE, ""), "overrides": overrides}
+
+
+def _write_config(run: RunDir, cfg: TrainConfig, invocation: dict[str, Any] | None) -> None:
+    """config.yaml, and beside it ``.hydra/overrides.yaml`` where a Hydra user looks for what made a run."""
+    write_config(run.path, cfg)
+    if invocation is not None:
+        (run.path / ".hydra").mkdir(exist_ok=True)
+        atomic_write_text(run.path / ".hydra" / "overrides.yaml",
+                          OmegaConf.to_yaml(OmegaConf.create(list(invocation["overrides"]))))
+
+
 def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None,
-              should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+              should_stop: Callable[[], bool] | None = None,
+              invocation: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train (or skip, or resume) one run; returns its outcome row. Never raises for a run's own failure.
 
     ``should_stop`` (``stopping.requested``): asked at every update boundary; when it says yes the run
@@ -252,7 +272,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             # an extension's config.yaml is written with its first checkpoint (``_record_checkpoints``): until then
             # latest.pt is the old budget's, and a run killed in between must still read as the old run
             if extended_from is None:
-                write_config(run.path, cfg)
+                _write_config(run, cfg, invocation)
             extension: dict[str, Any] = {} if extended_from is None else {"extended_from": extended_from}
             if cfg.sweep_keys:
                 extension["setting"] = setting_of(cfg)
@@ -261,7 +281,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             loaded = registry.provenance(cfg.env.name, cfg.arch.name)  # a plugin's module and version
             run.write_status("running", drop=("traceback", "finished"), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                              pid=os.getpid(), resumed=resumed, error="", **extension, **versions(),
-                             **({"plugins": loaded} if loaded else {}))
+                             **(invocation or {}), **({"plugins": loaded} if loaded else {}))
             try:
                 from capcli import ppo
 
@@ -289,7 +309,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 outcome.update(status="interrupted", steps=steps, wall_s=wall, error=note)
                 return outcome
             if extended_from is not None:
-                write_config(run.path, cfg)  # (written with its checkpoints already; once more, to be sure)
+                _write_config(run, cfg, invocation)  # (written with its checkpoints already; once more, to be sure)
             returned: dict[str, Any] = {"return": result.ep_return_mean}  # a keyword Python reserves
             run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
                              finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **returned)
@@ -367,7 +387,8 @@ def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
                                             "error": f"{stopping.how()} before it started"})
     progress = TrainProgress(run.name, rich=_launcher_is_in_process())
     with progress:
-        outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested))
+        outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested,
+                                            invocation=_invocation()))
     return _record_result(result_path, outcome)
 
 

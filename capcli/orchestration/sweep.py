@@ -49,9 +49,9 @@ def swept_keys(overrides: Sequence[str] | Sequence[Override]) -> list[str]:
 
 
 def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_only: str | None = None,
-                  extend: bool = False, objective: str | None = None) -> int:
+                  extend: bool = False, objective: str | None = None, command: str = "") -> int:
     """What ``capcli train`` does; returns the exit code. ``objective``: what a search (``hydra/sweeper=optuna``)
-    optimises (``orchestration.search``)."""
+    optimises (``orchestration.search``); ``command``: the command line, recorded in each run's run.json."""
     from capcli.orchestration import launch
 
     overrides = list(overrides)
@@ -81,6 +81,7 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         check_output_keys(parsed, hydra.master)
         hydra_dir = hydra_dir_for(str(hydra.master.store.root))
         hydra.place(hydra_dir)
+        hydra.record_command(command)
         if search.is_search(hydra):
             return search.search_command(hydra, task, flags, objective, hydra_dir)
         if keys := swept_keys(task):  # each setting of these trains into its own folder

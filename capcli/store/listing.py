@@ -1,8 +1,11 @@
-"""``capcli runs``: the store as a table."""
+"""``capcli runs``: the store as a table (rich on a terminal, plain columns through a pipe), or JSON lines."""
 
 from __future__ import annotations
 
+import json
+import sys
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 
@@ -11,16 +14,19 @@ from capcli.errors import UserError
 from capcli.store.runs import CorruptRunError, find_runs
 
 
-def print_runs(store: Path) -> None:
+def print_runs(store: Path, as_json: bool = False) -> None:
     if not store.exists():
         raise UserError(f"no store at {store}; train something first (capcli train) or pass --store PATH")
     if not store.is_dir():
         raise UserError(f"--store {store} is a file, not a store folder")
     runs = find_runs(store)
+    if not runs and as_json:
+        return  # no lines: a script reads zero runs
     if not runs:
         Console(width=max(120, Console().width)).print(f"no runs in {store}")
         return
     rows: list[tuple[str, ...]] = []
+    records: list[dict[str, Any]] = []
     for run in runs:
         status = run.status
         try:
@@ -41,10 +47,27 @@ def print_runs(store: Path) -> None:
             else:
                 note = f"{how}no checkpoint yet: the next capcli train starts it from scratch"
                 steps = 0
+        records.append({"experiment": run.experiment, "env": run.env, "arch": run.arch, "setting": run.setting or None,
+                        "seed": run.seed, "status": status, "steps": steps, "return": _number(record.get("return")),
+                        "updated": record.get("updated"), "note": str(note) or None, "path": str(run.path)})
         rows.append((run.experiment, run.env, run.arch, run.setting or "-", str(run.seed), status, f"{steps:,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
     columns: tuple[str, ...] = ("experiment", "env", "arch", "setting", "seed", "status", "steps", "last return",
                                 "updated", "note")
     if not any(run.setting for run in runs):  # a store without sweeps over other keys keeps its old table
         columns, rows = columns[:3] + columns[4:], [row[:3] + row[4:] for row in rows]
-    print_table(f"runs in {store}", columns, rows)
+    if as_json:
+        print("\n".join(json.dumps(r) for r in records))
+    elif sys.stdout.isatty():
+        print_table(f"runs in {store}", columns, rows)
+    else:  # a pipe or a file: columns a script can split on whitespace, no box characters
+        widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]
+        lines = ["  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in [columns, *rows]]
+        print("\n".join([f"runs in {store}", *lines]))
+
+
+def _number(value: Any) -> float | None:
+    """A run.json return as a JSON number (NaN and infinities are not JSON: null)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return float(value) if abs(float(value)) != float("inf") and value == value else None
