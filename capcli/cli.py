@@ -343,6 +343,7 @@ def report(
     report_folder.check_replaceable(target, default=out is None)
     report_folder.remove_stale(target)
     building = report_folder.building_folder(target)
+    typer.echo(f"report: {name} of {store}: loading runs and episodes; tables, figures, claims -> {target}", err=True)
     try:
         try:
             from capcli.report.compare import parse_keys

@@ -143,3 +143,16 @@ def test_each_run_records_the_command_and_its_overrides(trained):
     assert record["overrides"][:3] == ["experiment=smoke", "env=hsn", "arch=ca_mlp"]
     assert OmegaConf.to_container(OmegaConf.load(run / ".hydra" / "overrides.yaml")) == record["overrides"]
     assert (run / "config.yaml").is_file()
+
+
+def test_a_sweep_says_run_k_of_n_with_an_eta(tmp_path):
+    result = cli("train", "-m", "experiment=smoke", "env=hsn", "arch=ca_mlp", "seed=0,1", f"store.root={tmp_path}")
+    assert result.exit_code == 0, result.output
+    for shown in ("run 1 of 2: smoke/hsn/ca_mlp/seed_0", "run 2 of 2: smoke/hsn/ca_mlp/seed_1", "ETA", "sweep ETA"):
+        assert shown in result.output, result.output
+
+
+def test_report_says_what_it_does(trained, tmp_path):
+    result = cli("report", "--store", str(trained), "--out", str(tmp_path / "r"))
+    assert f"report: smoke of {trained}: loading runs and episodes; tables" in result.output, result.output
+    assert "Traceback" not in result.output

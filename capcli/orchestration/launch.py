@@ -36,7 +36,7 @@ from omegaconf.errors import OmegaConfBaseException
 from capcli import stopping
 from capcli.errors import UserError
 from capcli.orchestration.config import _user_dirs, checked_train_config, conf_dir, describe_config_error
-from capcli.orchestration.run import _IN_PROCESS_RESULTS, COMMAND_VARIABLE
+from capcli.orchestration.run import _IN_PROCESS_RESULTS
 from capcli.schema import TrainConfig
 
 CONFIG_NAME = "config"
@@ -108,17 +108,16 @@ class Session:
             self.master.hydra.sweep.dir = omegaconf_escaped(str(hydra_dir))
             self.master.hydra.overrides.hydra = [*self.master.hydra.overrides.hydra, *folders]
 
-    def record_command(self, command: str) -> None:
-        """``command`` in each job's environment (``COMMAND_VARIABLE``), under every launcher alike: Hydra's
-        ``hydra.job.env_set`` travels with the job's config into a joblib, Slurm or Ray worker."""
+    def set_job_env(self, name: str, value: str) -> None:
+        """``name=value`` in each job's environment, under every launcher alike: Hydra's ``hydra.job.env_set``
+        travels with the job's config into a joblib, Slurm or Ray worker (the jobs composed already get it too)."""
         from capcli.orchestration.output_keys import hydra_quoted, omegaconf_escaped
 
-        if not command:
-            return
-        with open_dict(self.master.hydra), read_write(self.master.hydra):
-            self.master.hydra.job.env_set[COMMAND_VARIABLE] = omegaconf_escaped(command)
-            self.master.hydra.overrides.hydra = [*self.master.hydra.overrides.hydra,
-                                                 f"++hydra.job.env_set.{COMMAND_VARIABLE}={hydra_quoted(command)}"]
+        for cfg in [self.master, *self.loader.composed.values()]:
+            with open_dict(cfg.hydra), read_write(cfg.hydra):
+                cfg.hydra.job.env_set[name] = omegaconf_escaped(value)
+                cfg.hydra.overrides.hydra = [*cfg.hydra.overrides.hydra,
+                                             f"++hydra.job.env_set.{name}={hydra_quoted(value)}"]
 
     def compose(self, job: Sequence[str]) -> TrainConfig:
         """Compose one job (``UserError`` naming a bad override), keep its config for the launcher, return it typed."""

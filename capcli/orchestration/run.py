@@ -24,10 +24,11 @@ from capcli import stopping
 from capcli.errors import UserError
 from capcli.orchestration.checkpoint_checks import missing_config_problem, unreadable_checkpoint
 from capcli.orchestration.config import checked_train_config
+from capcli.orchestration.invocation import JOBS_VARIABLE, job_index, job_invocation, write_run_config
 from capcli.orchestration.progress import TrainProgress
 from capcli.provenance import versions
 from capcli.schema import TrainConfig, incidental_paths
-from capcli.store.atomic import atomic_write_json, atomic_write_text
+from capcli.store.atomic import atomic_write_json
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
 
 if TYPE_CHECKING:
@@ -185,25 +186,6 @@ def done_outcome(cfg: TrainConfig) -> dict[str, Any] | None:
             "return": record.get("return", float("nan")), "wall_s": 0.0, "error": "already done"}
 
 
-COMMAND_VARIABLE = "CAPCLI_COMMAND"
-"""The environment variable that hands a job the ``capcli train`` command line that launched it."""
-
-
-def _invocation() -> dict[str, Any]:
-    """What made this job: the command line and the job's own overrides, as Hydra's ``overrides.yaml`` holds them."""
-    overrides = [str(o) for o in HydraConfig.get().overrides.task]
-    return {"command": os.environ.get(COMMAND_VARIABLE, ""), "overrides": overrides}
-
-
-def _write_config(run: RunDir, cfg: TrainConfig, invocation: dict[str, Any] | None) -> None:
-    """config.yaml, and beside it ``.hydra/overrides.yaml`` where a Hydra user looks for what made a run."""
-    write_config(run.path, cfg)
-    if invocation is not None:
-        (run.path / ".hydra").mkdir(exist_ok=True)
-        atomic_write_text(run.path / ".hydra" / "overrides.yaml",
-                          OmegaConf.to_yaml(OmegaConf.create(list(invocation["overrides"]))))
-
-
 def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = None,
               should_stop: Callable[[], bool] | None = None,
               invocation: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -272,7 +254,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
             # an extension's config.yaml is written with its first checkpoint (``_record_checkpoints``): until then
             # latest.pt is the old budget's, and a run killed in between must still read as the old run
             if extended_from is None:
-                _write_config(run, cfg, invocation)
+                write_run_config(run, cfg, invocation)
             extension: dict[str, Any] = {} if extended_from is None else {"extended_from": extended_from}
             if cfg.sweep_keys:
                 extension["setting"] = setting_of(cfg)
@@ -309,7 +291,7 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 outcome.update(status="interrupted", steps=steps, wall_s=wall, error=note)
                 return outcome
             if extended_from is not None:
-                _write_config(run, cfg, invocation)  # (written with its checkpoints already; once more, to be sure)
+                write_run_config(run, cfg, invocation)  # (written with its checkpoints already; once more, to be sure)
             returned: dict[str, Any] = {"return": result.ep_return_mean}  # a keyword Python reserves
             run.write_status("done", steps=result.steps, updates=result.updates, wall_s=wall,
                              finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **returned)
@@ -385,10 +367,12 @@ def _train_job(cfg: DictConfig, result_path: Path) -> dict[str, Any]:
         return _record_result(result_path, {"run": run.name, "path": str(run.path), "status": "not started",
                                             "steps": 0, "return": float("nan"), "wall_s": 0.0,
                                             "error": f"{stopping.how()} before it started"})
-    progress = TrainProgress(run.name, rich=_launcher_is_in_process())
+    total = int(os.environ.get(JOBS_VARIABLE) or 1)
+    index = job_index() if total > 1 else 0
+    progress = TrainProgress(run.name, rich=_launcher_is_in_process(), index=index, total=total)
     with progress:
         outcome = progress.finish(train_run(train_cfg, on_progress=progress.update, should_stop=stopping.requested,
-                                            invocation=_invocation()))
+                                            invocation=job_invocation()))
     return _record_result(result_path, outcome)
 
 

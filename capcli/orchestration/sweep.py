@@ -15,6 +15,7 @@ from hydra.core.override_parser.types import Override
 
 from capcli import stopping
 from capcli.errors import UserError
+from capcli.orchestration.invocation import COMMAND_VARIABLE, JOBS_VARIABLE
 from capcli.orchestration.launch import finish, hydra_dir_for, launch_jobs, open_folder, probe
 from capcli.orchestration.output_keys import check_folder_lengths, check_output_keys
 from capcli.orchestration.run import (  # noqa: F401 (re-exported: what tests and older code import from here)
@@ -81,7 +82,8 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         check_output_keys(parsed, hydra.master)
         hydra_dir = hydra_dir_for(str(hydra.master.store.root))
         hydra.place(hydra_dir)
-        hydra.record_command(command)
+        if command:
+            hydra.set_job_env(COMMAND_VARIABLE, command)
         if search.is_search(hydra):
             return search.search_command(hydra, task, flags, objective, hydra_dir)
         if keys := swept_keys(task):  # each setting of these trains into its own folder
@@ -104,6 +106,7 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
             # SIGTERM from here on: the jobs stop at their next update boundary with a checkpoint (the stop
             # file reaches those in other processes), and this process waits for them instead of dying under
             # them.
+            hydra.set_job_env(JOBS_VARIABLE, str(len(to_run)))
             with stopping.deferred(write=hydra_dir / stopping.STOP_FILE):
                 code = launch_jobs(hydra, [job for job, _ in to_run], multirun=multirun)
     return finish(hydra_dir, len(jobs), code, known=skipped)
