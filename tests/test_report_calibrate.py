@@ -44,12 +44,12 @@ def test_sampled_permutations_are_never_zero():
 
 def test_shifted_test_by_hand():
     """3 vs 3 runs, one size: 20 relabellings. A - 1 lies wholly below B, so the permutation test of "d < 1"
-    has the smallest p possible, 1/20; Welch's t (t = -6.1 on 4 df, p = 0.002) does not raise it, and "d > 1"
-    has p = 1."""
+    has the smallest p possible, 1/20; Welch's t (t = -6.1 on Hsu's 2 df, p = 0.013) does not raise it, and
+    "d > 1" has p = 1."""
     a, b = [np.array([1.0, 1.1, 1.2])], [np.array([0.5, 0.6, 0.7])]
     above, below = stats.shifted_pvalues(a, b, 1.0)
     assert below == pytest.approx(1 / 20) and above == pytest.approx(1.0)
-    assert stats.welch_pvalues(np.array([0.0, 0.1, 0.2]), b[0])[1] == pytest.approx(0.0018, abs=2e-4)
+    assert stats.welch_pvalues(np.array([0.0, 0.1, 0.2]), b[0])[1] == pytest.approx(0.0128, abs=2e-4)
     # shifted by 0.5 instead, A - 0.5 ties B exactly: the observed split is the median of the null
     above, below = stats.shifted_pvalues(a, b, 0.5)
     assert above >= 0.5 and below >= 0.5

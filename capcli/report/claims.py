@@ -53,10 +53,11 @@ DECISION_RULES = f"""\
 - **The test of every check** gives the larger of two one-sided p-values, so that it rejects only where both
   do: (1) a permutation test that relabels whole runs between A and B, one relabelling for every team size
   the check pools, with P(A > B) averaged over those sizes as its statistic (exact up to 5,000 relabellings,
-  252 at 5 vs 5 runs, else 20,000 sampled ones with p = (b + 1) / (B + 1)); (2) Welch's t-test on the runs'
-  means over those sizes. The permutation test is exact when the two archs' runs are exchangeable, but
-  with 3-5 runs it rejects too often when their spreads differ (the converged HMT runs differ up to 36x);
-  Welch's t keeps its level there, and the permutation test guards it where runs are far from normal. The
+  252 at 5 vs 5 runs, else 20,000 sampled ones with p = (b + 1) / (B + 1)); (2) Welch's t on the runs' means
+  over those sizes, with Hsu's min(na, nb) - 1 degrees of freedom. The permutation test is exact when the two
+  archs' runs are exchangeable, but with 3-5 runs it rejects too often when their spreads differ (the
+  converged HMT runs differ up to 36x); Welch's t with Hsu's df keeps its level there (Welch-Satterthwaite's
+  df did not: 5.7% at 3 runs), and the permutation test guards it where runs are far from normal. The
   smallest p is 1 / C(na + nb, na): 0.05 at 3 vs 3 runs, 1/252 = 0.004 at 5 vs 5, however many sizes.
   Bootstrap CIs (of whole runs) are shown for reading, not used to decide.
 - **"A beats B"**: statistic P(A > B), the probability of improvement (rliable, Agarwal et al. 2021): the

@@ -392,8 +392,8 @@ def permutation_pvalue(xs, ys) -> float:
 
 
 def welch_pvalues(xs, ys) -> tuple[float, float]:
-    """One-sided p-values (A above B, A below B) of Welch's t-test on the runs' means over tasks (Welch-
-    Satterthwaite degrees of freedom). NaN where both archs' runs are all equal (no spread to test against)."""
+    """One-sided p-values (A above B, A below B) of Welch's t on the runs' means over tasks, with Hsu's
+    min(na, nb) - 1 degrees of freedom. NaN where both archs' runs are all equal (no spread to test against)."""
     from scipy.special import stdtr  # the t distribution's CDF as a ufunc: calibrations run it millions of times
 
     x, y = as_runs(xs).mean(axis=1), as_runs(ys).mean(axis=1)
@@ -401,7 +401,10 @@ def welch_pvalues(xs, ys) -> tuple[float, float]:
         return float("nan"), float("nan")
     vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
     t = (x.mean() - y.mean()) / np.sqrt(vx + vy)
-    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))  # Welch-Satterthwaite
+    # Hsu's degrees of freedom, min(na, nb) - 1, not Welch-Satterthwaite's: with 3-5 runs and spreads up to 36x
+    # apart, Welch-Satterthwaite's df rejects 5.7% at nominal 5% (C2's most unequal pair, 3 runs); Hsu's keeps the
+    # level for any ratio of the spreads (Scheffe 1970), at some power
+    df = min(len(x), len(y)) - 1.0
     below = float(stdtr(df, t))
     return 1.0 - below, below
 
@@ -412,8 +415,8 @@ def run_pvalues(xs, ys, shift: float = 0.0) -> tuple[float, float]:
 
     Rejecting only where both reject keeps the level of each: the permutation test is exact for
     exchangeable runs, but with 3-5 runs it rejects too often when two archs' spreads differ (0.087 at a 36x
-    ratio and 3 runs); Welch's t keeps its level there (0.044-0.056), and the permutation test guards it
-    against the runs' departures from normality. Measured: ``capcli report calibrate``; docs/results/converged/
+    ratio and 3 runs); Welch's t with Hsu's degrees of freedom keeps its level for any ratio of the spreads,
+    and the permutation test guards it against the runs' departures from normality. Measured: ``capcli report calibrate``; docs/results/converged/
     calibration.md. Its p is never below the permutation test's 1 / C(na + nb, na).
     """
     x, y = as_runs(xs) - shift, as_runs(ys)
