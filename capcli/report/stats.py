@@ -416,8 +416,9 @@ def run_pvalues(xs, ys, shift: float = 0.0) -> tuple[float, float]:
     Rejecting only where both reject keeps the level of each: the permutation test is exact for
     exchangeable runs, but with 3-5 runs it rejects too often when two archs' spreads differ (0.087 at a 36x
     ratio and 3 runs); Welch's t with Hsu's degrees of freedom keeps its level for any ratio of the spreads,
-    and the permutation test guards it against the runs' departures from normality. Measured: ``capcli report calibrate``; docs/results/converged/
-    calibration.md. Its p is never below the permutation test's 1 / C(na + nb, na).
+    and the permutation test guards it against the runs' departures from normality. Measured: ``capcli report
+    calibrate``; docs/results/converged/calibration.md. Its p is never below the permutation test's
+    1 / C(na + nb, na).
     """
     x, y = as_runs(xs) - shift, as_runs(ys)
     perm = permutation_pvalues(x, y, "prob")
