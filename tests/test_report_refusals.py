@@ -54,9 +54,11 @@ def refused(result, out: Path) -> str:
     """The one error message of a refused report: exit 2, no traceback, nothing written."""
     assert result.exit_code == 2, result.output
     assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
-    assert "Traceback" not in result.output and result.output.startswith("error: ")
+    # the report says what it does first (one "report: ..." line on stderr), then refuses in one message
+    message = "".join(line for line in result.output.splitlines(keepends=True) if not line.startswith("report: "))
+    assert "Traceback" not in result.output and message.startswith("error: "), result.output
     assert not (out / "REPORT.md").exists() and not out.exists()
-    return result.output
+    return message
 
 
 def glance(out: Path) -> str:

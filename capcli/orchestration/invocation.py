@@ -23,7 +23,7 @@ JOBS_VARIABLE = "CAPCLI_JOBS"
 def job_invocation() -> dict[str, Any]:
     """What made this job: the command line and the job's own overrides, as Hydra's ``overrides.yaml`` holds them."""
     overrides = [str(o) for o in HydraConfig.get().overrides.task]
-    return {"command": os.environ.get(COMMAND_VARIABLE, ""), "overrides": overrides}
+    return {"command": decoded_command(os.environ.get(COMMAND_VARIABLE, "")), "overrides": overrides}
 
 
 def write_run_config(run: RunDir, cfg: TrainConfig, invocation: dict[str, Any] | None) -> None:
@@ -41,3 +41,21 @@ def job_index() -> int:
         return int(HydraConfig.get().job.num)
     except (OmegaConfBaseException, TypeError, ValueError):
         return 0
+
+
+def encoded_command(command: str) -> str:
+    """The command line as it travels in a Hydra override: URL-safe base64, so that no character of a store path
+    (quotes, ``=``, ``,``, ``${...}``) is parsed or interpolated by Hydra on its way to the job."""
+    import base64
+
+    return base64.urlsafe_b64encode(command.encode("utf-8", "surrogateescape")).decode("ascii")
+
+
+def decoded_command(value: str) -> str:
+    import base64
+    import binascii
+
+    try:
+        return base64.urlsafe_b64decode(value.encode("ascii")).decode("utf-8", "surrogateescape")
+    except (binascii.Error, ValueError):
+        return value  # set by hand, not by capcli train: as it is

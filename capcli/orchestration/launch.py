@@ -116,7 +116,10 @@ class Session:
         for cfg in [self.master, *self.loader.composed.values()]:
             with open_dict(cfg.hydra), read_write(cfg.hydra):
                 cfg.hydra.job.env_set[name] = omegaconf_escaped(value)
-                cfg.hydra.overrides.hydra = [*cfg.hydra.overrides.hydra,
+                # the list as stored, unresolved: reading its items would interpolate a ${...} in a store path
+                # within hydra.run.dir's override, and the jobs would then write outside the store
+                kept = OmegaConf.to_container(cfg.hydra.overrides.hydra, resolve=False)
+                cfg.hydra.overrides.hydra = [*(kept if isinstance(kept, list) else []),
                                              f"++hydra.job.env_set.{name}={hydra_quoted(value)}"]
 
     def compose(self, job: Sequence[str]) -> TrainConfig:

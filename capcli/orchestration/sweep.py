@@ -15,7 +15,7 @@ from hydra.core.override_parser.types import Override
 
 from capcli import stopping
 from capcli.errors import UserError
-from capcli.orchestration.invocation import COMMAND_VARIABLE, JOBS_VARIABLE
+from capcli.orchestration.invocation import COMMAND_VARIABLE, JOBS_VARIABLE, encoded_command
 from capcli.orchestration.launch import finish, hydra_dir_for, launch_jobs, open_folder, probe
 from capcli.orchestration.output_keys import check_folder_lengths, check_output_keys
 from capcli.orchestration.run import (  # noqa: F401 (re-exported: what tests and older code import from here)
@@ -83,7 +83,7 @@ def train_command(overrides: Sequence[str], multirun: bool, force: bool, cfg_onl
         hydra_dir = hydra_dir_for(str(hydra.master.store.root))
         hydra.place(hydra_dir)
         if command:
-            hydra.set_job_env(COMMAND_VARIABLE, command)
+            hydra.set_job_env(COMMAND_VARIABLE, encoded_command(command))
         if search.is_search(hydra):
             return search.search_command(hydra, task, flags, objective, hydra_dir)
         if keys := swept_keys(task):  # each setting of these trains into its own folder

@@ -149,8 +149,9 @@ def test_truncated_final_checkpoint_is_corrupt(store):
     run = the_run(store)
     data = run.final_checkpoint.read_bytes()
     run.final_checkpoint.write_bytes(data[: len(data) // 3])
-    listing = cli("runs", "--store", str(store))
-    assert "corrupt" in listing.output and "done" not in listing.output.split("note")[-1].split("│")[5]
+    listing = cli("runs", "--store", str(store), "--json")
+    (row,) = [json.loads(line) for line in listing.output.splitlines() if line.startswith("{")]
+    assert row["status"] != "done" and "corrupt" in (row["note"] or "") + row["status"], row
     outcome = train_in_process(store)
     assert outcome["status"] == "failed" and "final.pt" in outcome["error"]
     result = evaluate(store, "--force")
