@@ -106,6 +106,10 @@ def main() -> None:
             run_dir = args.store / args.experiment / "hmt" / arch / f"seed_{seed}"
             if (run_dir / "checkpoints" / "final.pt").is_file():
                 rows += diagnose_run(run_dir, args.teams, args.episodes)
+    if not rows:
+        raise SystemExit(f"error: no finished HMT GNN run of experiment {args.experiment!r} under {args.store} "
+                         f"(looked for {args.experiment}/hmt/<id_gnn|ca_gnn|ca_cc_gnn>/seed_<k>/checkpoints/final.pt, "
+                         f"seeds {args.seeds})")
     table = pd.DataFrame(rows)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
