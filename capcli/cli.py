@@ -314,6 +314,11 @@ def report(
         None, "--test-metrics", metavar="METRIC[,METRIC...]",
         help="With --compare: test only these metrics (e.g. return), so Holm's correction runs over fewer "
              "tests; tables and figures still show every metric."),
+    formats: str = typer.Option(
+        "png", "--format", metavar="<png|pdf|svg>[,...]",
+        help="Files each figure is written as, a comma list: png, pdf, svg (pdf and svg are vector, for papers). "
+             "REPORT.md shows the PNG when it is written, else the SVG."),
+    dpi: int = typer.Option(100, "--dpi", min=50, max=1200, help="Resolution of the PNG figures, dots per inch."),
 ) -> None:
     """Tables, figures and a verdict on each of the paper's claims, from the finished runs in the store.
 
@@ -326,10 +331,11 @@ def report(
     import shutil
 
     from capcli import stopping
-    from capcli.report import build_report
+    from capcli.report import build_report, figures_base
     from capcli.report.load import resolve_experiment
     from capcli.store import report_folder
 
+    figure_output = figures_base.output(figures_base.parse_formats(formats), dpi)
     checked_store(store)
     if out is not None:
         checked_store(out, "--out")
@@ -350,9 +356,10 @@ def report(
 
             if test_metrics is not None and compare is None:
                 raise UserError("--test-metrics chooses what --compare tests; give --compare KEY too")
-            build_report(store=store, experiment=experiment, out=building, allow_unfinished=allow_unfinished,
-                         allow_partial=allow_partial, compare=parse_keys(compare) if compare is not None else (),
-                         test_metrics=parse_keys(test_metrics) if test_metrics is not None else ())
+            with figure_output:
+                build_report(store=store, experiment=experiment, out=building, allow_unfinished=allow_unfinished,
+                             allow_partial=allow_partial, compare=parse_keys(compare) if compare is not None else (),
+                             test_metrics=parse_keys(test_metrics) if test_metrics is not None else ())
         except Exception:
             if stopping.received():  # an interrupt that a library turned into its own error
                 raise stopping.Terminated(stopping.how(), stopping.exit_code()) from None

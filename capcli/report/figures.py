@@ -3,34 +3,47 @@
 - training_curves.png: team return (and HMT's quota met, steps to quota) vs env steps, mean and range over seeds.
 - train_teams.png: the paper's Fig. 2 (training teams: HMT return, steps; HSN return, overlap).
 - <env>_<split>_boxes.png: box plots per arch, rows = metrics, columns = team sizes. Boxes pool
-  every episode of every seed (as the paper's); whiskers reach the furthest episode within 1.5
-  IQR; the white dot is the mean; no fliers drawn.
+  every episode of every seed (as the paper's; the figure's title says so); whiskers reach the furthest
+  episode within 1.5 IQR; the white dot is the mean; no fliers drawn.
+- <env>_<split>_seeds.png (figures_seeds.py): the same groups with the seed as the unit, as the claims
+  treat it: each run's mean over its episodes, the mean over seeds and its 95% bootstrap CI.
 - <env>_<split>_by_step.png: HMT % quota met / % lumber and concrete remaining by step; HSN %
-  fully connected by step. Per-seed means first; line = mean over seeds, band = 95% CI.
+  fully connected by step. Per-seed means first; line = mean over seeds, band = 95% CI. A quota
+  remaining is clipped at 0 per episode: over-delivery counts as nothing left, never below zero.
+
+Env-step axes read in thousands or millions ('200k', '2M'). Every figure is saved in the formats of
+``figures_base.output`` (``capcli report --format png,pdf,svg --dpi N``); figures_base.py holds the grid,
+legend and saving every figure shares.
 """
 
 from __future__ import annotations
 
-import io
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from matplotlib.collections import PolyCollection
-from matplotlib.patches import Patch
 
+from capcli.report.figures_base import (
+    DPI,
+    PANEL,
+    Figure,
+    Output,
+    current_output,
+    other_files,
+    set_output,
+    steps_axis,
+)
+from capcli.report.figures_base import archs_of as _archs
+from capcli.report.figures_base import finish as _finish
+from capcli.report.figures_base import grid as _grid
+from capcli.report.figures_seeds import seeds_figure
 from capcli.report.spec import (
     ENVS,
     arch_colour,
     arch_label,
-    arch_sort_key,
     box_metrics,
     by_step,
     env_title,
@@ -39,53 +52,13 @@ from capcli.report.spec import (
 )
 from capcli.report.spec import metric as metric_spec
 from capcli.report.stats import StepCurve, series_matrix, step_curves
-from capcli.store.atomic import atomic_write_bytes
 
-DPI = 100
-PANEL = (3.7, 2.8)  # inches per panel
+__all__ = ["DPI", "PANEL", "Figure", "box_figure", "box_stats", "by_step_figure", "seeds_figure", "training_figure",
+           "train_teams_figure", "write_figures"]
+
 GRID_POINTS = 100
 BOX_WIDTH = 0.6  # in units of the gap between boxes, as the paper's
-
-
-@dataclass(frozen=True)
-class Figure:
-    path: Path
-    title: str
-    caption: str
-
-
-def _archs(values) -> list[str]:
-    if isinstance(values, pd.Series):
-        values = values.unique()
-    return sorted(set(values), key=arch_sort_key)
-
-
-MARGIN = dict(left=0.95, right=0.2, bottom=0.55, top=0.95)  # inches; top holds title + legend
-
-
-def _grid(rows: int, cols: int, hspace: float = 0.45, legend_rows: int = 1):
-    """A fixed-margin grid (tight_layout costs more than drawing the figure, on every figure)."""
-    # At least ~7.5 in wide, so that the legend of five archs fits above a single column.
-    width = max(PANEL[0] * cols, 6.3) + MARGIN["left"] + MARGIN["right"]
-    top = MARGIN["top"] + 0.25 * (legend_rows - 1)
-    height = PANEL[1] * rows + MARGIN["bottom"] + top
-    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
-    fig.subplots_adjust(left=MARGIN["left"] / width, right=1 - MARGIN["right"] / width,
-                        bottom=MARGIN["bottom"] / height, top=1 - top / height,
-                        wspace=0.4, hspace=hspace)
-    return fig, axes
-
-
-def _finish(fig, archs: list[str], path: Path, title: str, ncol: int | None = None) -> None:
-    handles = [Patch(facecolor=arch_colour(a), edgecolor="black", label=arch_label(a)) for a in archs]
-    height = fig.get_figheight()
-    fig.suptitle(title, fontsize=12, y=1 - 0.12 / height, va="top")
-    fig.legend(handles=handles, loc="upper center", ncol=ncol or len(handles), frameon=False,
-               bbox_to_anchor=(0.5, 1 - 0.4 / height), fontsize=9)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI)
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+POOLED = "boxes pool every episode of every seed"
 
 
 class BoxStats(NamedTuple):
@@ -167,10 +140,12 @@ def box_figure(episodes: pd.DataFrame, env: str, split: str, path: Path) -> Figu
             if r == 0:
                 ax.set_title(f"{size} robots", fontsize=10)
     title = f"{env_title(env)}: {split_title(split)}"
-    _finish(fig, archs, path, title)
+    shown = _finish(fig, archs, path, f"{title} ({POOLED})")
     caption = (f"{title}: " + ", ".join(metric_spec(m).label for m in metrics) +
-               " per architecture and team size (boxes over all episodes of all seeds; dot = mean).")
-    return Figure(path, title, caption)
+               " per architecture and team size. The boxes pool every episode of every seed (so a seed with "
+               "more episodes weighs more, and the spread is mostly within runs); dot = mean. The seed-level "
+               "figure below treats each run as one value, as the claims do." + other_files(shown))
+    return Figure(shown, title, caption)
 
 
 def train_teams_figure(episodes: pd.DataFrame, path: Path) -> Figure | None:
@@ -186,10 +161,15 @@ def train_teams_figure(episodes: pd.DataFrame, path: Path) -> Figure | None:
     for ax, (env, metric) in zip(axes[0], panels):
         _box_panel(ax, frame[frame["env"] == env], metric, archs)
         ax.set_title(f"{env_title(env)}: {metric_spec(metric).label}", fontsize=10)
-    _finish(fig, archs, path, "Evaluation on the training teams")
-    return Figure(
-        path, "Training teams", "Every architecture evaluated on the teams it was trained on (the paper's Fig. 2)."
-    )
+    shown = _finish(fig, archs, path, f"Evaluation on the training teams ({POOLED})")
+    return Figure(shown, "Training teams", "Every architecture evaluated on the teams it was trained on (the paper's "
+                  "Fig. 2). The boxes pool every episode of every seed; the seed-level view of each env is "
+                  "`<env>_train_seeds`." + other_files(shown))
+
+
+def clipped(column: str) -> bool:
+    """A share of a quota still to deliver: clipped at 0 per episode (an over-delivered quota has 0% left)."""
+    return column.endswith("_remaining_by_step")
 
 
 def env_step_curves(episodes: pd.DataFrame, env: str) -> dict[str, dict[tuple, StepCurve]]:
@@ -201,6 +181,8 @@ def env_step_curves(episodes: pd.DataFrame, env: str) -> dict[str, dict[tuple, S
         if s.env != env or s.column not in episodes.columns:
             continue
         matrix, rows = series_matrix(episodes[s.column])  # the other env's rows are null
+        if clipped(s.column):  # over-delivery is nothing left, not a negative amount left
+            matrix = np.where(np.isnan(matrix), matrix, np.maximum(matrix, 0.0))
         keep = is_env[rows] & ~np.isnan(matrix).all(axis=1)
         if keep.any():
             out[s.column] = step_curves(matrix[keep], keys.iloc[rows[keep]], s.scale)
@@ -228,17 +210,21 @@ def by_step_figure(curves: dict[str, dict[tuple, StepCurve]], env: str, split: s
                 if curve.n_seeds > 1:
                     ax.fill_between(t, curve.low, curve.high, color=arch_colour(arch), alpha=0.2, lw=0)
             ax.set_xlabel("episode step", fontsize=9)
-            ax.set_ylabel(s.label, fontsize=9)
+            ax.set_ylabel(f"{s.label}\n(over-delivered = 0)" if clipped(s.column) else s.label, fontsize=9)
             if s.percent_of_episodes:
                 ax.set_ylim(-3, 103)
+            elif clipped(s.column):
+                ax.set_ylim(bottom=0)
             ax.grid(alpha=0.3)
             if r == 0 or one_size:
                 ax.set_title(f"{size} robots", fontsize=10)
     title = f"{env_title(env)}: {split_title(split)}, by step"
-    _finish(fig, archs, path, title)
+    shown = _finish(fig, archs, path, title)
     caption = (f"{title}: " + ", ".join(s.label for s in series) +
-               " (line: mean over seeds of the per-seed mean over episodes; band: 95% bootstrap CI over seeds).")
-    return Figure(path, title, caption)
+               " (line: mean over seeds of the per-seed mean over episodes; band: 95% bootstrap CI over seeds)." +
+               (" A quota remaining is clipped at 0 in each episode: a team that delivered more than the quota "
+                "has 0% left." if any(clipped(s.column) for s in series) else "") + other_files(shown))
+    return Figure(shown, title, caption)
 
 
 CURVE_PANELS = (("return", "team return (rollout mean)", 1.0), ("quota_met", "% episodes meeting the quota", 100.0),
@@ -263,6 +249,7 @@ def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
     archs = _archs(curves["arch"])
     panels = _curve_panels(curves)
     fig, axes = _grid(1, len(panels))
+    top = float(curves["step"].max())
     for ax, (env, column, label, scale) in zip(axes[0], panels):
         for arch in archs:
             runs = curves[(curves["env"] == env) & (curves["arch"] == arch)].dropna(subset=[column])
@@ -281,19 +268,27 @@ def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
                 ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=arch_colour(arch), alpha=0.2, lw=0)
         ax.set_title(env_title(env), fontsize=10)
         ax.set_xlabel("env steps", fontsize=9)
+        steps_axis(ax, top)
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
-    _finish(fig, archs, path, "Training curves")
-    return Figure(path, "Training curves",
+    shown = _finish(fig, archs, path, "Training curves")
+    return Figure(shown, "Training curves",
                   "During training (stochastic actions, training teams), against env steps: team return and, for "
                   "HMT, the share of episodes that met the quota and the steps to quota (an episode that misses "
                   "the quota counts its full length), each a mean over the episodes finished in an update. Line: "
-                  "mean over seeds; band: the range over seeds; drawn over the steps every seed has reached.")
+                  "mean over seeds; band: the range over seeds; drawn over the steps every seed has reached." +
+                  other_files(shown))
 
 
 def _render(task: tuple) -> Figure | None:
-    fn, args = task
-    return fn(*args)
+    """One figure, in the formats the caller asked for (a worker process does not share its module state)."""
+    fn, args, output = task
+    before = current_output()
+    set_output(output)
+    try:
+        return fn(*args)
+    finally:
+        set_output(before)
 
 
 def write_figures(episodes: pd.DataFrame, curves: pd.DataFrame, out: Path, workers: int | None = None) -> list[Figure]:
@@ -304,7 +299,7 @@ def write_figures(episodes: pd.DataFrame, curves: pd.DataFrame, out: Path, worke
     tasks: list[tuple] = [(training_figure, (curves, out / "training_curves.png"))]
     if not episodes.empty:
         # Box plots need only scalar columns: filtering them is cheap, the per-step lists are not.
-        slim = episodes[[c for c in ("env", "split", "team_size", "arch", "return", "steps", "overlap")
+        slim = episodes[[c for c in ("env", "split", "team_size", "arch", "seed", "return", "steps", "overlap")
                          if c in episodes.columns]]
         tasks.append((train_teams_figure, (slim[slim["split"] == "train"], out / "train_teams.png")))
         splits = set(slim["split"].unique())
@@ -314,8 +309,13 @@ def write_figures(episodes: pd.DataFrame, curves: pd.DataFrame, out: Path, worke
                 if split != "train":  # the training teams' boxes are train_teams.png
                     part = slim[(slim["env"] == env) & (slim["split"] == split)]
                     tasks.append((box_figure, (part, env, split, out / f"{env}_{split}_boxes.png")))
+                if "seed" in slim.columns:
+                    part = slim[(slim["env"] == env) & (slim["split"] == split)]
+                    tasks.append((seeds_figure, (part, env, split, out / f"{env}_{split}_seeds.png")))
                 step_split = {col: {k: v for k, v in c.items() if k[0] == split} for col, c in step.items()}
                 tasks.append((by_step_figure, (step_split, env, split, out / f"{env}_{split}_by_step.png")))
+    output: Output = current_output()
+    tasks = [(fn, args, output) for fn, args in tasks]
     if workers is None:
         workers = min(2, os.cpu_count() or 1) if len(episodes) > 50_000 else 1
     if workers > 1:
