@@ -23,6 +23,8 @@ from capcli.cli_parts import (
     choice,
     command_line,
     device_option,
+    option_values,
+    plugin_names,
     split_option,
     stops_cleanly,
     user_errors,
@@ -75,10 +77,14 @@ TRAIN_KEYS = ("seed", "device", "torch_threads", "env.team_size", "env.comm_radi
               "algo.total_steps", "algo.num_envs", "algo.learning_rate", "arch.hidden", "experiment.name")
 
 
-def _train_epilog() -> str:
-    """The config groups with their options, and the most used keys with their defaults (read when shown)."""
+def _train_epilog(args: Optional[list[str]] = None) -> str:
+    """The config groups with their options (the plugins' too: installed, and those of a ``--config-dir`` given
+    before ``--help``), and the most used keys with their defaults (read when shown)."""
     from capcli.orchestration.config import GROUPS, group_options
     from capcli.schema import TrainConfig
+
+    dirs = option_values(args or [], "--config-dir")
+    plugin = {"arch": plugin_names("archs", dirs), "env": plugin_names("envs", dirs)}
 
     def default(key: str) -> str:
         node: object = TrainConfig()
@@ -86,7 +92,8 @@ def _train_epilog() -> str:
             node = getattr(node, part)
         return "null" if node is None else str(node)
 
-    groups = "\n".join(f"  {g}: {', '.join(group_options(g))}" for g in GROUPS)
+    groups = "\n".join(f"  {g}: {', '.join(sorted({*group_options(g, [Path(d) for d in dirs]), *plugin.get(g, [])}))}"
+                       for g in GROUPS)
     keys = ", ".join(f"{k}={default(k)}" for k in TRAIN_KEYS)
     return (
         f"[b]Config groups[/b] (capcli's conf/; add your own options with --config-dir DIR):\n{groups}"
@@ -98,9 +105,24 @@ def _train_epilog() -> str:
 
 
 class _TrainCommand(TyperCommand):
+    def parse_args(self, ctx, args):
+        self.raw_args = list(args)  # what the help reads (--config-dir), before --help stops the parse
+        return super().parse_args(ctx, args)
+
     def format_help(self, ctx, formatter) -> None:
-        self.epilog = _train_epilog()
+        self.epilog = _train_epilog(getattr(self, "raw_args", []))
         super().format_help(ctx, formatter)
+
+
+class _EvaluateCommand(_TrainCommand):
+    def format_help(self, ctx, formatter) -> None:
+        stores = [*option_values(getattr(self, "raw_args", []), "--store"), "runs"]  # the runs' recorded plugins
+        names = {"env": plugin_names("envs", stores=stores), "arch": plugin_names("archs", stores=stores)}
+        for param in self.params:
+            if param.name in names and isinstance(param, TyperOption):
+                what = "architecture" if param.name == "arch" else "env"
+                param.help = f"Only this {what} ({', '.join(names[param.name])})."
+        TyperCommand.format_help(self, ctx, formatter)
 
 
 def _store_override(overrides: list[str], store: Optional[Path]) -> list[str]:
@@ -149,7 +171,10 @@ def train(
 
     try:
         with stopping.raising():  # SIGTERM: jobs checkpoint at their next update boundary, then exit 143
+            from capcli import registry
             from capcli.orchestration.sweep import train_command
+
+            registry.load_installed()  # every installed plugin is an option of its group (Hydra's "Available options")
 
             command = command_line(overrides or [], {"-m": multirun, "--force": force, "--extend": extend,
                                     "--store": store, "--config-dir": config_dir, "--objective": objective})
@@ -184,7 +209,7 @@ def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the r
 # --- evaluate / replay / store -----------------------------------------------------------
 
 
-@app.command()
+@app.command(cls=_EvaluateCommand)
 @stops_cleanly("the episode file being written was removed (finished ones are kept); run the same command "
                "again to finish")
 @user_errors
@@ -192,7 +217,7 @@ def evaluate(
     split: str = split_option(help="One split, a comma list of them, or all (the four, in that order)."),
     store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
     experiment: Optional[str] = typer.Option(None, "--experiment", help="Only this experiment."),
-    env: Optional[str] = typer.Option(None, "--env", help="Only this env (hsn, hmt)."),
+    env: Optional[str] = typer.Option(None, "--env", help="Only this env (its name; --help lists them)."),
     arch: Optional[str] = typer.Option(None, "--arch", help="Only this architecture."),
     sizes: Optional[str] = typer.Option(None, "--sizes", help="Team sizes, e.g. 3,4,5 (large-teams: 8,10,15)."),
     teams: int = typer.Option(100, "--teams", min=1, help="Teams per size."),
@@ -261,6 +286,15 @@ def store_repair(
 
     report = repair(file, out)
     typer.echo(report)
+
+
+@store_app.command("upgrade")
+@user_errors
+def store_upgrade(store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store.")) -> None:
+    """Bring a store written by an older capcli to today's format, in place (checksums, config keys added since)."""
+    from capcli.store.upgrade import upgrade_store
+
+    typer.echo(upgrade_store(checked_store(store)))
 
 
 @export_app.command("mlflow")

@@ -51,11 +51,19 @@ def bench_train(
         None, help="Hydra overrides of the benchmarked config, e.g. algo.num_envs=256; env=, arch= and "
         "torch_threads= (comma lists too) choose the rows. Without env=: both envs, or the experiment's own."
     ),
+    config_dir: Optional[Path] = typer.Option(
+        None, "--config-dir", help="Your own config folder, as for `capcli train`: its options and the plugins its "
+        "plugins.yaml names (arch=, env=)."),
 ) -> None:
     """Training throughput per env and architecture: end to end, rollout, update, compute bound."""
     from capcli.bench.train import run_train_bench
 
-    run_train_bench(json_lines=json_lines, updates=updates, overrides=overrides or [])
+    overrides = list(overrides or [])
+    if config_dir is not None:
+        from capcli.orchestration.config import user_config_override
+
+        overrides.append(user_config_override(config_dir))
+    run_train_bench(json_lines=json_lines, updates=updates, overrides=overrides)
 
 
 @bench_app.command("study")

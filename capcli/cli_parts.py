@@ -173,3 +173,40 @@ def split_option(**kwargs: Any) -> Any:
 def device_option(**kwargs: Any) -> Any:
     return typer.Option("cpu", "--device", parser=parse_device, metavar=metavar(DEVICES),
                         autocompletion=_completer(DEVICES), **kwargs)
+
+
+# --- the plugins a command's help lists -----------------------------------------------------
+
+
+def option_values(args: Sequence[str], option: str) -> list[str]:
+    """The values ``option`` is given in raw command-line ``args`` (``--opt V`` or ``--opt=V``): what a help
+    text reads before the command has parsed anything (``--config-dir DIR --help``)."""
+    values = []
+    for i, arg in enumerate(args):
+        if arg == option and i + 1 < len(args):
+            values.append(args[i + 1])
+        elif arg.startswith(option + "="):
+            values.append(arg.split("=", 1)[1])
+    return values
+
+
+def plugin_names(kind: str, config_dirs: Sequence[str] = (), stores: Sequence[str] = ()) -> list[str]:
+    """Every arch (``kind`` "archs") or env name there is: capcli's, the installed plugins' (one that does not
+    load is said once and left out), those of ``config_dirs``' plugins.yaml and those the runs of ``stores``
+    record; for help texts, so nothing here raises."""
+    from capcli import registry
+    from capcli.store.runs import find_runs
+
+    registry.load_installed()
+    for folder in config_dirs:
+        try:
+            registry.load_config_dir(folder)
+        except UserError as err:
+            typer.echo(f"warning: {err}", err=True)
+    for store in stores:
+        for run in find_runs(store) if Path(store).is_dir() else []:
+            try:
+                registry.load_recorded(run.read_run_json())
+            except (UserError, OSError):
+                continue
+    return list(registry.archs(installed=False) if kind == "archs" else registry.envs(installed=False))

@@ -93,6 +93,9 @@ def check_spec(cls: type[ArchSpec] | type[EnvSpec], obj: Any, where: str, name: 
             problems.append(f"episode_steps must be an int >= 1, got {obj.episode_steps!r}")
         if not obj.variants:
             problems.append("variants must hold at least one reward rule")
+        elif obj.default_variant is not None and obj.default_variant not in obj.variants:
+            problems.append(f"default_variant {obj.default_variant!r} is not one of its variants "
+                            f"({', '.join(obj.variants)})")
         for key in ("env_class", "pool", "new_robots"):
             if getattr(obj, key) is None:
                 problems.append(f"{key} is missing")

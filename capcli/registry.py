@@ -93,16 +93,48 @@ def builtin_env_names() -> tuple[str, ...]:
 
 
 _LOADED: set[tuple[str, str | None]] = set()
+_BROKEN: dict[tuple[str, str], plugins.PluginError] = {}
+"""Installed plugins that did not load when every one was listed: each is said once (``_warn``) and skipped, so a
+command that does not use it goes on; asking for it by name raises its error."""
 
 
 def _plugins(kind: str, name: str | None) -> None:
-    """Register the installed plugins of ``kind`` (just those named ``name``, when given), once each."""
+    """Register the installed plugins of ``kind`` (just those named ``name``, when given), once each. Asked for
+    by name, a broken plugin raises its ``PluginError``; listed (``name`` None), it is said once and skipped."""
     if (kind, name) in _LOADED or (kind, None) in _LOADED:
+        if name is not None and (kind, name) in _BROKEN:
+            raise _BROKEN[(kind, name)]
         return
     for ep in plugins.entry_points(kind):
         if (name is None or ep.name == name) and not _is_registered(kind, ep):
-            register(kind, plugins.load_entry_point(kind, ep))
+            try:
+                register(kind, plugins.load_entry_point(kind, ep))
+                _BROKEN.pop((kind, ep.name), None)
+            except plugins.PluginError as err:
+                if name is not None:
+                    raise
+                if (kind, ep.name) not in _BROKEN:
+                    _BROKEN[(kind, ep.name)] = err
+                    _warn(err)
     _LOADED.add((kind, name))  # only once every one loaded: a broken plugin says so every time it is asked for
+
+
+def _warn(err: plugins.PluginError) -> None:
+    import sys
+
+    print(f"warning: {err} (skipped: commands that do not use it go on)", file=sys.stderr)
+
+
+def load_installed() -> None:
+    """Register every installed plugin that loads (those that do not are said once and skipped): what the options
+    of ``train``'s help, Hydra's "Available options" and the valid group options list."""
+    _plugins("archs", None)
+    _plugins("envs", None)
+
+
+def broken() -> dict[tuple[str, str], str]:
+    """The installed plugins that did not load so far: (kind, name) -> the one-line reason."""
+    return {key: str(err) for key, err in _BROKEN.items()}
 
 
 def _is_registered(kind: str, ep: object) -> bool:
@@ -198,7 +230,7 @@ def load_recorded(record: Mapping[str, object]) -> None:
 def get_arch(name: str) -> ArchSpec:
     """The spec of architecture ``name``; ``ValueError`` naming the known ones when there is none."""
     if name not in _ARCHS:
-        _plugins("archs", name)
+        _plugins("archs", name)  # a broken installed plugin of that name raises its own error here
     if name not in _ARCHS:
         raise ValueError(f"unknown architecture {name!r}; valid: {', '.join(_ARCHS)}")
     return _ARCHS[name]

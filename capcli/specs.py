@@ -164,7 +164,11 @@ class EnvSpec:
     new_robots_text: str = ""
     """The new robots' distribution in words, for episode files and reports."""
     variants: tuple[str, ...] = ("paper",)
-    """Reward rules it knows; the first is the default."""
+    """Reward rules it knows; the first is the default (``env=NAME`` composes ``env.variant`` to it)."""
+    default_variant: str | None = None
+    """The reward rule ``env=NAME`` composes to, when it is not the first of ``variants``: a spec made from HMT's
+    with ``dataclasses.replace`` sets its own default without reordering them (None: the first). It is moved to
+    the front of ``variants``, so ``variants[0]`` is always the default."""
     paper_total_steps: int | None = None
     """The paper's budget per run, in env steps (None: the paper has none; reports then show no share)."""
     metrics: tuple[Metric, ...] = ()
@@ -185,6 +189,11 @@ class EnvSpec:
     """The evaluation splits that apply."""
     source: str = "capcli"
     version: str = ""
+
+    def __post_init__(self) -> None:
+        default = self.default_variant
+        if default is not None and default in self.variants and self.variants[0] != default:
+            object.__setattr__(self, "variants", (default, *(v for v in self.variants if v != default)))
 
     @property
     def cap_dim(self) -> int:

@@ -97,10 +97,13 @@ def test_a_bad_plugin_is_one_message_and_no_run_folder(entry_points, tmp_path, n
     assert not (tmp_path / "store" / "smoke").exists()
 
 
-def test_a_plugin_named_like_a_builtin_is_refused(entry_points):
+def test_a_plugin_named_like_a_builtin_is_refused(entry_points, capsys):
+    """Listed with every other plugin, it is said once and left out (a command that does not use it goes on)."""
     entry_points("archs", "ca_mlp", GOOD.format(name="ca_mlp"))
-    with pytest.raises(UserError, match="clashes with capcli's own architecture 'ca_mlp'"):
-        registry.archs()
+    assert registry.archs()["ca_mlp"].source == "capcli"
+    registry.archs()
+    err = capsys.readouterr().err
+    assert err.count("clashes with capcli's own architecture 'ca_mlp'") == 1
 
 
 def test_a_plugin_file_beside_the_configs(tmp_path, monkeypatch):

@@ -34,6 +34,9 @@ def env_seed(split_seed: int, split: str, size: int) -> int:
 def _check(options: EvalOptions) -> list[int]:
     if options.split not in study.SPLITS:
         raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(study.SPLITS)}")
+    if (options.env is not None and registry.find_env(options.env) is None) or (
+            options.arch is not None and registry.find_arch(options.arch) is None):
+        _register_store_plugins(options)  # a file plugin's arch or env, found where its runs recorded it
     if options.env is not None and registry.find_env(options.env) is None:
         raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(registry.envs())}")
     if options.arch is not None and registry.find_arch(options.arch) is None:
@@ -67,6 +70,18 @@ def _check(options: EvalOptions) -> list[int]:
     if options.split == "train" and sizes != [4]:
         raise UserError(f"split 'train' holds the paper's 5 training teams of 4 robots; drop --sizes (got {sizes})")
     return sizes
+
+
+def _register_store_plugins(options: EvalOptions) -> None:
+    """Register the plugins the store's runs record (``registry.load_recorded``): a file plugin beside a config
+    folder is known to the store's runs, not to an installed package."""
+    from capcli.store.runs import find_runs
+
+    for run in find_runs(options.store, options.experiment):
+        try:
+            registry.load_recorded(run.read_run_json())
+        except UserError:
+            continue
 
 
 def _check_meaningful(sizes: list[int], runs: list[Any]) -> None:

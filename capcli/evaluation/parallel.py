@@ -2,10 +2,11 @@
 
 One evaluation is a batched rollout on one core (``EvalOptions.threads``), so a study's evaluation on a machine
 with free cores is as many times faster as it has workers. Workers are spawned (never forked: a forked torch
-thread pool can hang) and take one run at a time; each run's file is written and locked exactly as in one
-process. Ctrl-C reaches every worker through the terminal; a SIGTERM to ``capcli evaluate`` alone is handed on
-to them. Either way each worker removes the file it was writing (``EpisodeWriter``), finished files stay, and the
-command ends as one process would: one line and exit 130 or 143.
+thread pool can hang) and take one run at a time, each first registering the plugins its run.json records (a
+file plugin beside a ``--config-dir``, which a spawned process has not loaded); each run's file is written and
+locked exactly as in one process. Ctrl-C reaches every worker through the terminal; a SIGTERM to
+``capcli evaluate`` alone is handed on to them. Either way each worker removes the file it was writing
+(``EpisodeWriter``), finished files stay, and the command ends as one process would: one line and exit 130 or 143.
 """
 
 from __future__ import annotations
@@ -31,12 +32,19 @@ def _worker(evaluate_one: EvaluateOne, run_path: str, options: EvalOptions, size
     """One run, in a worker: its outcome and each size's mean return (for the parent's progress)."""
     import torch
 
+    from capcli import registry
+    from capcli.errors import UserError
     from capcli.store.runs import RunDir
 
     torch.set_num_threads(max(1, options.threads))
     console = stderr_console()
     means: list[tuple[int, float]] = []
-    outcome = evaluate_one(RunDir(Path(run_path)), options, sizes, teams, lambda size, m: means.append((size, m)),
+    run = RunDir(Path(run_path))
+    try:  # a spawned worker has not seen the plugins the parent registered: a file beside a --config-dir
+        registry.load_recorded(run.read_run_json())
+    except UserError:
+        pass  # an unreadable run.json: evaluate_one names it
+    outcome = evaluate_one(run, options, sizes, teams, lambda size, m: means.append((size, m)),
                            lambda text: console.print(f"[evaluate] {text}", highlight=False, markup=False))
     return outcome, means
 

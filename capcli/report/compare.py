@@ -63,31 +63,46 @@ def _text(value: object) -> str:
 
 def check_keys(setups: pd.DataFrame, keys: Sequence[str]) -> None:
     """UserError for a key no run's config has, or one that is the same in every run (nothing to compare),
-    naming the keys that do differ."""
-    from capcli.report.setup import setup_keys
+    naming the keys that do differ. An architecture's own settings (a plugin's ``arch.emb``) count among its
+    own runs: the other architectures do not have them."""
+    from capcli.report.setup import own_arch_keys, setup_keys
 
     if setups.empty:
         return
-    known = set(setup_keys(setups)) | {"arch", "arch.name"}
-    varying = sorted(k for k in known - {"arch.name"} if _value(setups, k).astype(str).nunique() > 1)
+    own = set(own_arch_keys(setups))
+    known = set(setup_keys(setups)) | own | {"arch", "arch.name"}
+    varying = sorted(k for k in known - {"arch.name"} if _settings(setups, k, own) > 1)
     for key in keys:
         if key not in known:
             raise UserError(
                 f"--compare {key}: no run's config has that key (or it does not change what a run learns); "
                 f"keys that differ between these runs: {', '.join(varying) or 'none'}")
-        if _value(setups, key).astype(str).nunique() < 2:
+        if _settings(setups, key, own) < 2:
+            shown = _value(setups, key)[setups[key].notna()] if key in own else _value(setups, key)
             raise UserError(
-                f"--compare {key}: every run has {key}={_value(setups, key).iloc[0]}, so there is nothing to "
+                f"--compare {key}: every run has {key}={shown.iloc[0]}, so there is nothing to "
                 f"compare; keys that differ between these runs: {', '.join(varying) or 'none'}")
+
+
+def _settings(setups: pd.DataFrame, key: str, own: set[str]) -> int:
+    """How many values ``key`` takes: over every run, or for an architecture's own key, the most among the runs
+    of one architecture that has it."""
+    if key not in own:
+        return int(_value(setups, key).astype(str).nunique())
+    having = setups[setups[key].notna()]
+    return max((int(g[key].map(_text).nunique()) for _, g in having.groupby("arch")), default=0)
 
 
 def resolve_groups(setups: pd.DataFrame, keys: Sequence[str]) -> Groups:
     """Each run's group from its config's values of ``keys`` (``check_keys`` first)."""
+    from capcli.report.setup import own_arch_keys
+
     by_arch = "arch" in keys or "arch.name" in keys
     settings = [k for k in keys if k not in ("arch", "arch.name")]
+    own = set(own_arch_keys(setups))
     of_run, values, arch = {}, {}, {}
-    for _, row in setups.iterrows():
-        setting = {k: _text(row[k]) for k in settings}
+    for _, row in setups.iterrows():  # an architecture's own key is no part of another architecture's group
+        setting = {k: _text(row[k]) for k in settings if k not in own or _text(row[k]) != "null"}
         label = SEPARATOR.join([arch_label(row["arch"]), *(f"{k}={v}" for k, v in setting.items())])
         of_run[row["run"]] = label
         values[label] = {**({"arch": row["arch"]} if by_arch else {}), **setting}
