@@ -133,3 +133,57 @@ def test_the_trainer_applies_the_runs_thread_count_and_restores_the_callers(tmp_
     cb = Threads()
     train(tiny(1, f"torch_threads={want}"), RunDir(tmp_path), callbacks=[cb])
     assert cb.seen == [want] and torch.get_num_threads() == before
+
+
+def test_tensorboard_holds_the_runs_config_in_the_hparams_tab_after_a_stop_and_resume(tmp_path):
+    """The run's config.yaml, as orchestration writes it, read back from the event files by TensorBoard's own
+    reader: the HParams plugin's experiment and session summaries beside the training scalars."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import metadata, plugin_data_pb2
+
+    from capcli.store.runs import write_config
+
+    run = RunDir(tmp_path)
+    cfg = tiny(3, "algo.ent_coef=0.03", "env.comm_radius=0.8")
+    write_config(run.path, cfg)
+    assert train(cfg, run, callbacks=[Recorder(stop_at=2 * PER_UPDATE)]).stopped
+    assert not train(cfg, run).stopped  # a resume opens a second event file: each must say the same
+    files = sorted(run.train_dir.glob("events.out.tfevents*"))
+    assert len(files) == 2
+    for path in files:
+        events = EventAccumulator(str(path))
+        events.Reload()
+        content = events.PluginTagToContent(metadata.PLUGIN_NAME)
+        start = plugin_data_pb2.HParamsPluginData.FromString(content[metadata.SESSION_START_INFO_TAG])
+        hparams = start.session_start_info.hparams
+        assert hparams["algo.ent_coef"].number_value == pytest.approx(0.03)
+        assert hparams["env.comm_radius"].number_value == pytest.approx(0.8)
+        assert hparams["env.name"].string_value == "hsn" and hparams["arch.name"].string_value == "ca_mlp"
+        assert hparams["algo.total_steps"].number_value == 3 * PER_UPDATE and hparams["seed"].number_value == 3
+        assert hparams["algo.anneal_lr"].bool_value is False
+        experiment = plugin_data_pb2.HParamsPluginData.FromString(content[metadata.EXPERIMENT_TAG]).experiment
+        assert {m.name.tag for m in experiment.metric_infos} == {"rollout/ep_return_mean", "rollout/ep_len_mean"}
+        assert {h.name for h in experiment.hparam_infos} >= {"algo.ent_coef", "algo.learning_rate", "env.variant"}
+    steps = [s.step for path in files for s in _scalars(path, "rollout/ep_return_mean")]
+    assert steps == [PER_UPDATE * k for k in (1, 2, 3)]  # the scalars the tab's metric column reads
+
+
+def test_a_bare_run_folder_trains_without_hparams(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = RunDir(tmp_path)
+    train(tiny(1), run)  # ppo.train on a folder without config.yaml (bench, a test): no HParams, no failure
+    (path,) = run.train_dir.glob("events.out.tfevents*")
+    events = EventAccumulator(str(path))
+    events.Reload()
+    with pytest.raises(KeyError):
+        events.PluginTagToContent("hparams")
+    assert "rollout/ep_return_mean" in events.Tags()["scalars"]
+
+
+def _scalars(path, tag: str) -> list:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(path))
+    events.Reload()
+    return events.Scalars(tag) if tag in events.Tags()["scalars"] else []

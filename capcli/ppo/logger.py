@@ -1,7 +1,10 @@
 """The training log: SB3's logger writing ``progress.csv`` and TensorBoard events, appending on resume.
 
 Column names come from ``capcli.store.runs`` (``STEP_KEY``, ``RETURN_KEY``, ...), which the
-report reads too.
+report reads too. The TensorBoard events also hold the run's config in the HParams tab (``hparams``): every
+key of the run's ``config.yaml`` flattened (``algo.ent_coef``), with the episode return and length as its
+metrics, written into the run's own event file so that TensorBoard's HParams table lists each run of a store
+with its settings beside its scalars.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ import csv
 import io
 import sys
 from pathlib import Path
+from typing import Any
 
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, TensorBoardOutputFormat
 
@@ -63,7 +67,57 @@ def _tensorboard(folder: Path, resume_step: int | None) -> TensorBoardOutputForm
     tb = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)
     tb.writer = SummaryWriter(log_dir=str(folder), purge_step=None if resume_step is None else resume_step + 1)
     tb._is_closed = False
+    config = run_config(folder.parent / "config.yaml")
+    if config:
+        write_hparams(tb.writer, config)
     return tb
+
+
+HPARAM_METRICS = (episode_key("return"), episode_key("length"))
+"""The scalars the HParams tab shows beside each run's settings (their last logged values)."""
+
+
+def run_config(path: Path) -> dict[str, Any]:
+    """The run's config as the store holds it (orchestration writes it before training); {} when there is none
+    (``ppo.train`` called on a bare folder) or it cannot be read: the HParams tab is a view, never a failure."""
+    import yaml
+
+    try:
+        config = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return {}
+    return config if isinstance(config, dict) else {}
+
+
+def hparam_values(config: dict[str, Any], prefix: str = "") -> dict[str, bool | int | float | str]:
+    """``config`` flattened to dotted keys (``algo.ent_coef``) with values TensorBoard takes: numbers, booleans
+    and strings as they are, ``None`` as 'null', lists as their YAML-like text (``[a, b]``)."""
+    out: dict[str, bool | int | float | str] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(hparam_values(value, f"{name}."))
+        elif value is None:
+            out[name] = "null"
+        elif isinstance(value, (bool, int, float, str)):
+            out[name] = value
+        elif isinstance(value, (list, tuple)):
+            out[name] = "[" + ", ".join(map(str, value)) + "]"
+        else:
+            out[name] = str(value)
+    return out
+
+
+def write_hparams(writer: Any, config: dict[str, Any]) -> None:
+    """The HParams plugin's three summaries (experiment, session start and end), written into ``writer``'s own
+    event file. ``SummaryWriter.add_hparams`` would write them into a new sub-run named by the clock, which
+    TensorBoard shows as a second run without the training scalars."""
+    from torch.utils.tensorboard.summary import hparams
+
+    experiment, start, end = hparams(hparam_values(config), {m: 0.0 for m in HPARAM_METRICS})
+    file_writer = writer._get_file_writer()
+    for summary in (experiment, start, end):
+        file_writer.add_summary(summary)
 
 
 def make_logger(folder: Path, stdout: bool, resume_step: int | None) -> Logger:
