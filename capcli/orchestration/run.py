@@ -29,6 +29,7 @@ from capcli.orchestration.progress import TrainProgress
 from capcli.provenance import versions
 from capcli.schema import TrainConfig, incidental_paths
 from capcli.store.atomic import atomic_write_json
+from capcli.store.identity import with_defaults
 from capcli.store.runs import CorruptRunError, RunDir, RunLockedError, setting_name, write_config
 
 if TYPE_CHECKING:
@@ -63,6 +64,10 @@ def run_dir_for(cfg: TrainConfig) -> RunDir:
 
 
 def _config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """'key: old -> new' for each key that differs, incidental keys aside. A key either config lacks counts at the
+    schema's default: a key a later capcli added is no change to a run made before it existed (issue 29 §15)."""
+    if not prefix:
+        old, new = with_defaults(old), with_defaults(new)
     diffs = []
     for key in sorted(set(old) | set(new)):
         if f"{prefix}{key}" in _INCIDENTAL:

@@ -42,6 +42,17 @@ def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_part
             + _train_command(by_name[next(iter(data.bad_configs))], data.store, force=True)
             + "), or remove its folder to report without it (rm -r FOLDER)."
         )
+    outdated = [(run, old) for run in data.runs if data.status.get(run.name) in ("corrupt", "interrupted")
+                and (old := run.outdated_checkpoint())]
+    if outdated:  # not damaged: written before checksums, and one command signs them
+        raise UserError(
+            f"{_count(len(outdated), 'run')} of experiment {data.experiment!r} in {where} "
+            f"{'was' if len(outdated) == 1 else 'were'} written by a capcli from before checkpoints carried "
+            "checksums, so their checkpoints cannot be verified yet:\n  "
+            + "\n  ".join(f"{run.path}: {old.name} has no {old.name}.sha256" for run, old in outdated)
+            + f"\nUpgrade the store once with `capcli store upgrade --store {data.store}` (it checks each such "
+            "checkpoint against its run folder and adds its checksum), then run the report again."
+        )
     unfinished = [run for run in data.runs if data.status.get(run.name) != "done"]
     if unfinished:
         described = [f"{run.path}: {_unfinished(run, data)}" for run in unfinished]

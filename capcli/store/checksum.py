@@ -10,6 +10,7 @@ passes any valid checkpoint, another run's included). Only hashlib and zipfile: 
 from __future__ import annotations
 
 import hashlib
+import pickletools
 import zipfile
 from pathlib import Path
 
@@ -67,7 +68,47 @@ def checkpoint_problem(path: str | Path) -> str:
         return f"checkpoint {path} cannot be read ({err.strerror or err}); {fix}"
 
 
+def records_identity(path: str | Path) -> bool | None:
+    """Whether checkpoint ``path`` records a run identity (every checkpoint since checksums did; the ones from
+    before do not), read from its pickle's opcodes without running it and without torch; None when it is not a
+    readable torch checkpoint at all."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            name = next((n for n in z.namelist() if n.endswith("/data.pkl") or n == "data.pkl"), None)
+            if name is None or z.getinfo(name).file_size > 64 << 20:  # tensors are stored beside it, not in it
+                return None
+            data = z.read(name)
+        return any(arg == "identity" for _, arg, _ in pickletools.genops(data))
+    except (OSError, zipfile.BadZipFile, ValueError, EOFError, KeyError):
+        return None
+
+
+def predates_checksums(path: str | Path) -> bool:
+    """Whether checkpoint ``path`` was written by a capcli from before checksums: no sidecar beside it and no run
+    identity in it. A checkpoint of today's capcli whose sidecar was deleted holds its identity, and stays refused
+    as unverifiable; one from before is what ``capcli store upgrade`` checks against its run folder and signs."""
+    path = Path(path)
+    return path.is_file() and not sidecar(path).is_file() and records_identity(path) is False
+
+
+def upgrade_hint(path: str | Path) -> str:
+    """The one message for a checkpoint from before checksums: what it is and the command that upgrades it."""
+    path = Path(path)
+    try:
+        from capcli.store.runs import RunDir
+
+        root = str(RunDir(path.parent.parent).root)
+    except (IndexError, ValueError):
+        root = "STORE"
+    return (f"checkpoint {path} was written by a capcli from before checkpoints carried checksums (no "
+            f"{sidecar(path).name} beside it, no run identity in it); upgrade the store once with "
+            f"`capcli store upgrade --store {root}`, which checks each such checkpoint against its run folder and "
+            "adds its checksum")
+
+
 def _digest_problem(path: Path, actual: str, fix: str) -> str:
+    if not sidecar(path).is_file() and predates_checksums(path):
+        return upgrade_hint(path)
     if not sidecar(path).is_file():
         return (f"checkpoint {path} has no checksum file {sidecar(path).name} beside it (deleted, or the checkpoint "
                 f"was copied in without it), so it cannot be verified as this run's; {fix}")

@@ -27,11 +27,17 @@ The config digest leaves out the keys the schema marks incidental in generation 
 ``sweep_keys``, ``store``, ``device``, ``torch_threads``, ``algo.checkpoint_every``, the free-text
 ``experiment.description``; see ``capcli.schema.INCIDENTAL``): later marks leave the digest alone, so every
 store's files keep verifying.
+A config written before a key existed digests as if it held the key's default (``DIGESTED_KEYS``), and a key
+the schema gains after those is left out while it holds its default: a run made before a key existed keeps
+its digest, and a resume or an evaluate under today's config (the key at its default) still recognises it.
 No torch here: the light commands (runs, report) import this.
 """
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -39,7 +45,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from capcli.schema import DIGEST_GENERATION, incidental_paths
+from capcli.schema import DIGEST_GENERATION, TrainConfig, incidental_paths
 from capcli.store.runs import RunDir
 
 DIGEST_EXCLUDED: tuple[str, ...] = incidental_paths(DIGEST_GENERATION)
@@ -51,6 +57,22 @@ NOTE_PATHS = ("experiment.description",)
 IDENTITY_KEYS = ("experiment", "env", "arch", "seed", "steps", "config_sha256")
 """What a checkpoint's ``"identity"`` holds."""
 EPISODE_IDENTITY_KEYS = ("experiment", "env", "arch", "seed")
+DIGESTED_KEYS = (
+    "env.name", "env.variant", "env.team_size", "env.comm_radius", "env.safety", "env.paper_total_steps",
+    "arch.name", "arch.hidden", "arch.aggregation",
+    "algo.name", "algo.total_steps", "algo.num_envs", "algo.num_steps", "algo.learning_rate", "algo.adam_eps",
+    "algo.anneal_lr", "algo.gamma", "algo.advantage", "algo.gae_lambda", "algo.nstep", "algo.target_update_every",
+    "algo.update_epochs", "algo.num_minibatches", "algo.clip_coef", "algo.clip_vloss", "algo.ent_coef",
+    "algo.vf_coef", "algo.max_grad_norm", "algo.norm_adv", "algo.bootstrap_truncation", "algo.advantages_per_epoch",
+    "algo.resample_every", "algo.log_every", "algo.log_stdout",
+    "experiment.name", "experiment.revision", "seed",
+)
+"""The schema's keys that every recorded digest covers, frozen: those of the schema when checkpoints first
+recorded a digest (4b9dd2e), less the generation-1 incidental ones (an architecture's own keys, a plugin's,
+are digested as stored). A config missing one (``experiment.revision``, added at 7d71f87: configs from before
+it) digests with the schema's default in its place. A key the schema gains from now on is not listed here, so
+it is digested only when it holds something other than its default: adding a key moves no digest of any
+store. Never edit this list: every checkpoint and episode file carries a digest that must keep verifying."""
 
 
 def _canonical(value: Any) -> Any:
@@ -66,11 +88,77 @@ def _canonical(value: Any) -> Any:
     return str(value)
 
 
+def schema_defaults() -> dict[str, Any]:
+    """The schema's defaults as a nested dict in config.yaml's shape (``TrainConfig``'s own groups: an
+    architecture's own config class may add keys, which have no default here); a field without a default is
+    left out."""
+
+    def of(cls: type) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if f.default is not dataclasses.MISSING:
+                out[f.name] = copy.deepcopy(f.default)
+            elif f.default_factory is not dataclasses.MISSING:
+                factory = f.default_factory
+                out[f.name] = of(factory) if isinstance(factory, type) and dataclasses.is_dataclass(factory) \
+                    else factory()
+        return out
+
+    return of(TrainConfig)
+
+
+def with_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of a stored ``config`` with every key the schema has and it lacks added at its default: a key a
+    later capcli added (``experiment.revision``) is no change to a run made before it existed. What the config
+    holds is kept as it is, keys the schema does not know included."""
+    def fill(value: Any, defaults: Any) -> Any:
+        if not isinstance(value, Mapping):
+            return copy.deepcopy(value)
+        out = {k: copy.deepcopy(v) for k, v in value.items()}
+        if isinstance(defaults, Mapping):
+            for key, default in defaults.items():
+                out[key] = fill(out[key], default) if key in out else copy.deepcopy(default)
+        return out
+
+    return fill(config, schema_defaults())
+
+
+@functools.lru_cache(maxsize=1)
+def _schema_keys() -> dict[str, Any]:
+    """{dotted key: canonical default} of every key of the schema's own groups."""
+    out: dict[str, Any] = {}
+    for key, value in schema_defaults().items():
+        if isinstance(value, dict):
+            out.update({f"{key}.{sub}": _canonical(v) for sub, v in value.items()})
+        else:
+            out[key] = _canonical(value)
+    return out
+
+
+def _get(config: dict[str, Any], path: str) -> tuple[dict[str, Any] | None, str]:
+    """(the mapping that holds ``path``'s last part, that part), or (None, ...) when a group is not a mapping."""
+    *groups, key = path.split(".")
+    holder: Any = config
+    for group in groups:
+        holder = holder.get(group) if isinstance(holder, dict) else None
+    return (holder if isinstance(holder, dict) else None), key
+
+
 def config_digest(config: Any) -> str:
     """sha256 (hex) of a run's config (a nested dict, as in config.yaml or ``dataclasses.asdict``) without
-    its incidental keys and ``experiment.description``."""
+    its incidental keys and ``experiment.description``; the schema's keys it lacks count at their defaults, and
+    keys the schema gained after ``DIGESTED_KEYS`` count only when they hold something else."""
     value = _canonical(config)
     if isinstance(value, dict):
+        defaults = _schema_keys()
+        for path, default in defaults.items():
+            holder, key = _get(value, path)
+            if holder is None:
+                continue
+            if path in DIGESTED_KEYS and key not in holder:
+                holder[key] = default  # written before the key existed: what it ran with was the default
+            elif path not in DIGESTED_KEYS and key in holder and holder[key] == default:
+                del holder[key]  # added after digests were first recorded: at its default, no change
         value = {k: v for k, v in value.items() if k not in INCIDENTAL_KEYS}
         for path in INCIDENTAL_PATHS:
             group, key = path.split(".")

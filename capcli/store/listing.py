@@ -11,6 +11,7 @@ from rich.console import Console
 
 from capcli.console import fmt, print_table
 from capcli.errors import UserError
+from capcli.store.checksum import upgrade_hint
 from capcli.store.runs import CorruptRunError, find_runs
 
 
@@ -36,6 +37,8 @@ def print_runs(store: Path, as_json: bool = False) -> None:
         note = record.get("error", "") if status in ("failed", "corrupt") else ""
         if status == "corrupt" and not note:
             note = run.checkpoint_problem()
+        if status in ("corrupt", "interrupted") and (old := run.outdated_checkpoint()):
+            status, note = "outdated", upgrade_hint(old)  # written before checksums: upgraded, not retrained
         steps = record.get("steps")
         if not isinstance(steps, int) or isinstance(steps, bool):
             steps = 0

@@ -246,6 +246,13 @@ class RunDir:
 
         return checkpoint_problem(self.final_checkpoint)
 
+    def outdated_checkpoint(self) -> Path | None:
+        """The first of final.pt, latest.pt written by a capcli from before checkpoints carried checksums
+        (``store.checksum.predates_checksums``: ``capcli store upgrade`` signs it), or None."""
+        from capcli.store.checksum import predates_checksums
+
+        return next((p for p in (self.final_checkpoint, self.latest_checkpoint) if predates_checksums(p)), None)
+
     @property
     def status(self) -> str:
         try:
