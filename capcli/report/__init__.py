@@ -27,7 +27,7 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     ``allow_unfinished``: pool runs that are not done; ``allow_partial``: pool repaired or short episode
     files; either way REPORT.md lists them at a glance. ``compare``: config keys whose settings are put side
     by side (``report.compare``) instead of the paper's claims; ``test_metrics``: the metrics it tests (all)."""
-    from capcli.report import claims, document, figures, load, setup, stats, tables, vouch
+    from capcli.report import claims, document, figures, load, paper_claims, setup, stats, tables, vouch
 
     start = time.perf_counter()
     store = Path(store)
@@ -54,12 +54,13 @@ def build_report(store: Path, experiment: str | None = None, out: Path | None = 
     # every run's score per group and metric: what the claims test, and what `report calibrate --summary` resamples
     atomic_write_text(out / "run_scores.csv", scores.to_csv(index=False))
     figs = figures.write_figures(data.episodes, data.curves, out)
-    results = claims.evaluate_claims(scores)
+    shown = paper_claims.claims_for(zip(data.setups.get("env", ()), data.setups.get("arch", ())))
+    results = claims.evaluate_claims(scores, shown) if shown else []
     preliminary = {env: s.preliminary for env, s in setups.items()}
     setup_md = setup.render_setups(setups)
     if data.caveats:  # claims.md carries what REPORT.md says at a glance
         setup_md += "\n\n" + "\n".join(f"- {c}" for c in data.caveats)
-    claims_md = claims.render_claims(results, preliminary, setup_md)
+    claims_md = claims.render_claims(results, preliminary, setup_md) if shown else paper_claims.NO_CLAIMS
     atomic_write_text(out / "claims.md", claims_md)
     report = document.render_report(data, summary, figs, results, claims_md, out, time.perf_counter() - start,
                                     setups)

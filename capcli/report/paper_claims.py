@@ -4,6 +4,7 @@ words of the paper it tests. ``report.claims`` runs them on the runs that exist 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -213,3 +214,18 @@ READINGS = {
 }
 
 CLAIMS = tuple(replace(c, source=SOURCES[c.key], reading=READINGS[c.key]) for c in CLAIMS)
+
+
+def claims_for(pairs: Iterable[tuple[str, str]]) -> tuple[Claim, ...]:
+    """The claims a store can speak to, from the (env, arch) of its runs: those of a paper env of which it holds
+    runs of a paper architecture. () when it holds none (a store of plugin runs only): the report then lists no
+    claim rather than C1-C7 as inconclusive for want of runs that were never meant to be there."""
+    held = {env for env, arch in pairs if env in PAPER_ENVS and arch in PAPER_ARCHS}
+    return tuple(c for c in CLAIMS if c.env in held)
+
+
+NO_CLAIMS = ("# Claims of the paper, checked on this store\n\nNone: the paper's claims C1-C7 are about its "
+             f"architectures ({', '.join(PAPER_ARCHS)}) on its envs ({', '.join(PAPER_ENVS)}), and this store "
+             "holds no run of them. A claim about a plugin's architecture or env is one you add "
+             "(docs/extending.md).")
+"""claims.md when ``claims_for`` is empty."""
