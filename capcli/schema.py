@@ -27,7 +27,8 @@ from capcli import registry
 from capcli.names import check_name
 from capcli.study import NUM_TRAINING_TEAMS, TRAINING_TEAM_SIZE, TRAINING_TEAM_SIZES
 
-__all__ = ["ADVANTAGES", "AlgoConfig", "ArchConfig", "EnvConfig", "ExperimentConfig", "StoreConfig", "TrainConfig",
+__all__ = ["ADVANTAGES", "PRECISIONS", "AlgoConfig", "ArchConfig", "EnvConfig", "ExperimentConfig", "StoreConfig",
+           "TrainConfig",
            "arch_config_class", "check_name", "config_type_problem", "incidental", "incidental_paths"]
 
 INCIDENTAL = "incidental"
@@ -165,6 +166,8 @@ class AlgoConfig:
     """Recompute advantages and returns with the current critic before every epoch (the authors' code), not once."""
     resample_every: int = 10
     """Episodes between training-team resamples, per env."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16': the networks' forward and backward under CPU autocast (weights and Adam stay fp32)."""
     checkpoint_every: int = incidental(200_000, generation=1)
     """Env steps between checkpoints of latest.pt (at the first update past each multiple, plus one at the end);
     a resume is exact from any update boundary."""
@@ -192,6 +195,7 @@ class AlgoConfig:
         _check(not math.isnan(self.max_grad_norm) and self.max_grad_norm > 0, "algo.max_grad_norm", "> 0",
                self.max_grad_norm)
         _check(self.advantage in ADVANTAGES, "algo.advantage", f"one of {list(ADVANTAGES)}", self.advantage)
+        _check(self.precision in PRECISIONS, "algo.precision", f"one of {list(PRECISIONS)}", self.precision)
 
 
 @dataclass
@@ -246,6 +250,7 @@ class TrainConfig:
 
 
 ADVANTAGES = ("gae", "nstep")
+PRECISIONS = ("fp32", "bf16")
 """``algo.advantage``: GAE(lambda) with the current critic, or the paper's n-step returns with a target critic."""
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import copy
 import random
+import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,24 @@ def torch_threads(n: int) -> Iterator[None]:
             torch.set_num_threads(before)
 
 
+def autocast(precision: str, device: torch.device) -> AbstractContextManager[object]:
+    """The networks' precision inside: bf16 autocast for ``precision='bf16'`` (``algo.precision``: matrix
+    products in bf16, reductions and the weights in fp32), nothing for fp32. Callers cast what leaves the
+    networks to fp32, so the losses, GAE and the rollout's log-probabilities are fp32 either way."""
+    if precision != "bf16":
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def warn_slow_bf16(algo: AlgoConfig, device: torch.device) -> None:
+    """bf16 without the CPU's BF16 instructions is emulated: it trains, slower than fp32. Say so once."""
+    from capcli.bench.roofline import has_bf16_instructions
+
+    if algo.precision == "bf16" and device.type == "cpu" and not has_bf16_instructions():
+        warnings.warn("algo.precision=bf16 on a CPU without BF16 instructions (AVX512_BF16 or AMX): torch emulates "
+                      "it, and training will be slower than fp32", RuntimeWarning, stacklevel=2)
+
+
 def check_algo(algo: AlgoConfig) -> None:
     positive = ["num_envs", "num_steps", "update_epochs", "num_minibatches", "checkpoint_every", "nstep",
                 "target_update_every", "resample_every", "log_every"]
@@ -70,11 +89,14 @@ class Parts:
     generator: torch.Generator
     """Action sampling and minibatch shuffling (checkpointed)."""
     device: torch.device
+    precision: str = "fp32"
+    """``algo.precision``: what ``autocast`` runs the networks' forward and backward in."""
 
 
 def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
     get_arch(cfg.arch.name)  # bad settings fail before anything is built
     check_algo(cfg.algo)
+    warn_slow_bf16(cfg.algo, device)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
@@ -94,4 +116,4 @@ def build_parts(cfg: TrainConfig, device: torch.device) -> Parts:
     # The fused kernel: one pass per tensor instead of ~10 ops (deterministic; same Adam, rounding aside).
     optimizer = torch.optim.Adam(groups, lr=algo.learning_rate, eps=algo.adam_eps, fused=device.type in ("cpu", "cuda"))
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
-    return Parts(env, resampler, actor, critic, target_critic, optimizer, generator, device)
+    return Parts(env, resampler, actor, critic, target_critic, optimizer, generator, device, algo.precision)

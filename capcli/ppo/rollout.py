@@ -11,7 +11,7 @@ import torch
 from capcli.envs.api import Team
 from capcli.policies import sample_actions
 from capcli.ppo.functional import log_softmax
-from capcli.ppo.parts import Parts
+from capcli.ppo.parts import Parts, autocast
 
 
 @dataclass
@@ -115,13 +115,15 @@ def collect(parts: Parts, buf: Rollout, obs: torch.Tensor, stats: EpisodeStats) 
     """
     env, resampler = parts.env, parts.resampler
     team = resampler.team  # changes only when an episode ends
+    precision = autocast(parts.precision, parts.device)
     for t in range(buf.obs.shape[0]):
         adjacency = env.adjacency
         buf.obs[t] = obs
         buf.capabilities[t] = team.capabilities
         buf.ids[t] = team.ids
         buf.adjacency[t] = adjacency
-        logits = parts.actor(obs, team, adjacency)
+        with precision:
+            logits = parts.actor(obs, team, adjacency).float()
         actions = sample_actions(logits, parts.generator)
         buf.actions[t] = actions
         buf.logprobs[t] = log_softmax(logits).gather(-1, actions.unsqueeze(-1)).squeeze(-1)

@@ -33,7 +33,7 @@ from capcli.ppo.functional import (
     value_loss,
 )
 from capcli.ppo.logger import log, make_logger
-from capcli.ppo.parts import Parts, build_parts, resolve_device, torch_threads
+from capcli.ppo.parts import Parts, autocast, build_parts, resolve_device, torch_threads
 from capcli.ppo.rollout import EpisodeStats, Rollout, collect
 from capcli.schema import AlgoConfig, TrainConfig
 from capcli.store.runs import RunDir
@@ -100,6 +100,7 @@ def update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> dict[str, float]:
     per_robot = torch.stack([buf.logprobs.flatten(0, 1), adv, returns, values], dim=-1)  # (rows, N, 4)
     groups = [group["params"] for group in parts.optimizer.param_groups]
     mb_size = math.ceil(rows / algo.num_minibatches)
+    precision = autocast(parts.precision, parts.device)  # the forward passes; the losses run in fp32
     totals = torch.zeros(7, device=parts.device)
     n = 0
     for epoch in range(algo.update_epochs):
@@ -110,11 +111,12 @@ def update(parts: Parts, buf: Rollout, algo: AlgoConfig) -> dict[str, float]:
         for mb in order.split(mb_size):
             mb_inputs = inputs.index_select(0, mb)
             mb_old_logprobs, mb_adv, mb_returns, mb_values = per_robot.index_select(0, mb).unbind(-1)
-            logits = parts.actor.forward_inputs(mb_inputs, adjacency.index_select(0, mb))
+            with precision:
+                logits = parts.actor.forward_inputs(mb_inputs, adjacency.index_select(0, mb)).float()
+                new_values = parts.critic.forward_inputs(mb_inputs).float()
             logprob, entropy = categorical_logprob_entropy(logits, actions.index_select(0, mb))
             mb_adv = normalise(mb_adv) if algo.norm_adv else mb_adv
             pg = clipped_policy_loss(logprob, mb_old_logprobs, mb_adv, algo.clip_coef)
-            new_values = parts.critic.forward_inputs(mb_inputs)
             v_loss = value_loss(new_values, mb_values, mb_returns, algo.clip_coef if algo.clip_vloss else None)
             ent = entropy.mean()
             loss = pg.loss - algo.ent_coef * ent + algo.vf_coef * v_loss

@@ -43,6 +43,7 @@ algo:
   bootstrap_truncation: true
   advantages_per_epoch: false
   resample_every: 10
+  precision: fp32
   checkpoint_every: 200000
   log_every: 1
   log_stdout: false
