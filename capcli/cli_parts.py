@@ -210,3 +210,23 @@ def plugin_names(kind: str, config_dirs: Sequence[str] = (), stores: Sequence[st
             except (UserError, OSError):
                 continue
     return list(registry.archs(installed=False) if kind == "archs" else registry.envs(installed=False))
+
+
+def plugin_versions(store: Path) -> list[str]:
+    """``capcli runs``' lines under its table: each plugin code the store's runs were trained with, and how many runs
+    each (capcli's own arch and env need none: capcli's revision is in run.json)."""
+    from collections import Counter
+
+    from capcli.provenance import code_label
+    from capcli.store.runs import find_runs
+
+    counts: Counter[str] = Counter()
+    for run in find_runs(store):
+        try:
+            recorded = run.read_run_json().get("plugins")
+        except (UserError, OSError):
+            continue
+        for entry in recorded.values() if isinstance(recorded, dict) else ():
+            if isinstance(entry, dict):
+                counts[code_label(entry)] += 1
+    return [f"plugin {label}: {n} run{'s' * (n != 1)}" for label, n in sorted(counts.items())]

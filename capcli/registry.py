@@ -199,13 +199,16 @@ _FILE_PLUGINS: dict[tuple[str, str], dict[str, str]] = {}
 
 
 def provenance(env: str, arch: str) -> dict[str, dict[str, str]]:
-    """run.json's ``plugins``: for a plugin's env and arch, its name, module, version and (a file plugin) the
-    dotted path and folder it was loaded from; {} for capcli's own."""
+    """run.json's ``plugins``: for a plugin's env and arch, its name, module, version, the digest of its source
+    (``provenance.source_digest``: what a re-run compares, as capcli's revision) and (a file plugin) the dotted
+    path and folder it was loaded from; {} for capcli's own."""
+    from capcli.provenance import source_digest
+
     out = {}
     for kind, spec in (("envs", get_env(env)), ("archs", get_arch(arch))):
         if spec.source != "capcli":
             out[kind] = {"name": spec.name, "module": spec.source, "version": spec.version,
-                         **_FILE_PLUGINS.get((kind, spec.name), {})}
+                         "source_sha256": source_digest(spec), **_FILE_PLUGINS.get((kind, spec.name), {})}
     return out
 
 

@@ -43,6 +43,8 @@ def test_train_evaluate_report_replay_a_plugin_arch_on_a_plugin_env(tmp_path: Pa
     run = tmp_path / "runs/smoke/hsn_speed/ca_attn/seed_0"
     record = json.loads((run / "run.json").read_text())
     assert record["status"] == "done"
+    digest = record["plugins"]["archs"].pop("source_sha256")  # the package's source (issue 31 §3)
+    assert len(digest) == 64 and record["plugins"]["envs"]["source_sha256"] == digest
     assert record["plugins"]["archs"] == {"name": "ca_attn", "module": "capcli_plugin_example.specs",
                                           "version": "0.1.0"}
     assert record["plugins"]["envs"]["name"] == "hsn_speed"

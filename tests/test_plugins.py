@@ -118,6 +118,7 @@ def test_a_plugin_file_beside_the_configs(tmp_path, monkeypatch):
         assert compose(["arch=beside_arch", override]).arch.name == "beside_arch"
         assert _train(tmp_path, "arch=beside_arch", override) == 0
         record = json.loads((tmp_path / "store/smoke/hsn/beside_arch/seed_0/run.json").read_text())
+        assert len(record["plugins"]["archs"].pop("source_sha256")) == 64  # beside_mod.py's (issue 31 §3)
         assert record["plugins"]["archs"] == {"name": "beside_arch", "module": "beside_mod", "version": "",
                                               "path": "beside_mod:SPEC", "dir": str(conf.resolve())}
         (conf / "plugins.yaml").write_text("archs: ['beside_mod:NOPE']\n")

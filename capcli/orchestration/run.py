@@ -183,8 +183,8 @@ def done_outcome(cfg: TrainConfig) -> dict[str, Any] | None:
             record = run.read_run_json()
             if record.get("status") != "done" or not run.config_path.exists():
                 return None
-            if _config_diff(run.config(), asdict(cfg)) or run.checkpoint_problem():
-                return None
+            if _config_diff(run.config(), asdict(cfg)) or run.checkpoint_problem() or _plugin_changes(record, cfg):
+                return None  # (a changed plugin: the job refuses it, or records the code --accept-plugin-code kept)
     except (CorruptRunError, RunLockedError, UserError, OSError):
         return None  # the job itself says what is wrong, as it always has
     return {"run": run.name, "path": str(run.path), "status": "skipped", "steps": record.get("steps", 0),
@@ -242,6 +242,9 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
                 if diffs:
                     extended_from, checked_config = int(record.get("steps", 0)), old_config
             if record.get("status") == "done" and (problem := run.checkpoint_problem()):
+                outcome["error"] = problem
+                return outcome
+            if record and (problem := _plugin_problem(run, record, cfg)):  # its plugin's code changed
                 outcome["error"] = problem
                 return outcome
             if record.get("status") == "done" and extended_from is None:
@@ -308,6 +311,33 @@ def train_run(cfg: TrainConfig, on_progress: Callable[[dict], None] | None = Non
     except OSError as err:
         outcome["error"] = f"cannot write the run folder {run.path}: {err.strerror or err}"
         return outcome
+
+
+def _plugin_changes(record: dict[str, Any], cfg: TrainConfig) -> list[str]:
+    from capcli import registry
+    from capcli.provenance import plugin_code_changes
+
+    if not record.get("plugins"):  # capcli's own arch and env: its revision, not a plugin's code
+        return []
+    return plugin_code_changes(record.get("plugins"), registry.provenance(cfg.env.name, cfg.arch.name))
+
+
+def _plugin_problem(run: RunDir, record: dict[str, Any], cfg: TrainConfig) -> str:
+    """The refusal of a run whose plugin's source changed since it was trained (``provenance``), as a changed
+    config is refused; with ``--accept-plugin-code`` the run keeps its results and records the code it now stands
+    for (and what it was trained with, ``plugins_trained``)."""
+    from capcli import registry
+    from capcli.provenance import accepting, plugin_code_problem
+
+    if not record.get("plugins"):
+        return ""
+    current = registry.provenance(cfg.env.name, cfg.arch.name)
+    if problem := plugin_code_problem(run.name, record.get("plugins"), current, accepting()):
+        return problem
+    if _plugin_changes(record, cfg):
+        run.write_status(str(record.get("status")), plugins=current,
+                         plugins_trained=record.get("plugins_trained") or record.get("plugins"))
+    return ""
 
 
 def _record_checkpoints(run: RunDir, config: TrainConfig | None = None) -> Callback:

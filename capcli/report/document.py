@@ -63,7 +63,7 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         except ValueError:
             return str(p)
 
-    from capcli.report.setup import render_setups
+    from capcli.report.setup import plugin_code_caveats, render_setups
 
     setups = setups or {}
     preliminary = {env: s.preliminary for env, s in setups.items()}
@@ -79,6 +79,7 @@ def render_report(data: StoreData, summary: pd.DataFrame, figures: list[Figure],
         f"- does not hold: {_glance(claims, FAILS, preliminary)}",
         f"- inconclusive: {_glance(claims, INCONCLUSIVE, preliminary)}",
         *(f"- {caveat}" for caveat in data.caveats),  # runs and files pooled by a flag; mixed revisions
+        *(f"- {caveat}" for caveat in plugin_code_caveats(data.setups)),  # several versions of a plugin's code
         "",
         "## What produced these numbers", "",
         render_setups(setups), "",

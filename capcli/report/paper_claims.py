@@ -217,11 +217,12 @@ CLAIMS = tuple(replace(c, source=SOURCES[c.key], reading=READINGS[c.key]) for c 
 
 
 def claims_for(pairs: Iterable[tuple[str, str]]) -> tuple[Claim, ...]:
-    """The claims a store can speak to, from the (env, arch) of its runs: those of a paper env of which it holds
-    runs of a paper architecture. () when it holds none (a store of plugin runs only): the report then lists no
-    claim rather than C1-C7 as inconclusive for want of runs that were never meant to be there."""
-    held = {env for env, arch in pairs if env in PAPER_ENVS and arch in PAPER_ARCHS}
-    return tuple(c for c in CLAIMS if c.env in held)
+    """The claims to show, from the (env, arch) of a store's runs: all of them when it holds a run of a paper
+    architecture on a paper env (a study under way lists what it still misses), () when it holds none (a store of
+    plugin runs only): the report then lists no claim rather than C1-C7 inconclusive for want of runs that were
+    never meant to be there."""
+    held = any(env in PAPER_ENVS and arch in PAPER_ARCHS for env, arch in pairs)
+    return CLAIMS if held else ()
 
 
 NO_CLAIMS = ("# Claims of the paper, checked on this store\n\nNone: the paper's claims C1-C7 are about its "

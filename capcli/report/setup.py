@@ -84,9 +84,35 @@ def run_setups(runs: list, configs: dict[str, dict], records: dict[str, dict]) -
         record = records.get(run.name, {})
         rows.append({"run": run.name, "env": run.env, "arch": run.arch, "seed": run.seed,
                      "capcli": str(record.get("capcli", "?")), "git_rev": revision(record),
+                     "plugins": plugin_codes(record),
                      "steps_done": record.get("steps"),
                      **{k: _hashable(v) for k, v in flat.items() if k not in NOT_SETUP}})
     return pd.DataFrame(rows)
+
+
+def plugin_codes(record: dict) -> str:
+    """The plugin code a run was trained with (run.json's ``plugins``), as one text: '' for capcli's own."""
+    from capcli.provenance import code_label
+
+    recorded = record.get("plugins")
+    entries = [e for e in (recorded.values() if isinstance(recorded, dict) else ()) if isinstance(e, dict)]
+    return "; ".join(code_label(e) for e in entries)
+
+
+def plugin_code_caveats(frame: pd.DataFrame) -> list[str]:
+    """REPORT.md's lines at a glance when the runs pool several versions of one plugin's code (as they say for
+    capcli's revisions)."""
+    if frame.empty or "plugins" not in frame:
+        return []
+    by_plugin: dict[str, dict[str, int]] = {}
+    for text in frame["plugins"]:
+        for label in filter(None, str(text).split("; ")):
+            name = label.split(" (", 1)[0]
+            by_plugin.setdefault(name, {})
+            by_plugin[name][label] = by_plugin[name].get(label, 0) + 1
+    return [f"**runs from {len(codes)} versions of plugin {name}'s code**: "
+            + "; ".join(f"{label} ({n} run{'s' * (n != 1)})" for label, n in sorted(codes.items()))
+            for name, codes in sorted(by_plugin.items()) if len(codes) > 1]
 
 
 def revision(record: dict) -> str:
@@ -199,6 +225,8 @@ class EnvSetup:
     revisions: list[str]
     versions: list[str]
     evaluation: dict[str, dict[str, Any]] = field(default_factory=dict)
+    plugins: list[str] = field(default_factory=list)
+    """The plugin code its runs were trained with (``plugin_codes``), each once."""
 
     @property
     def budget(self) -> int:
@@ -240,7 +268,8 @@ def env_setups(frame: pd.DataFrame, evals: pd.DataFrame) -> dict[str, EnvSetup]:
                 evaluation[split] = {k: files.iloc[0][k] for k in EVAL_KEYS}
         out[env] = EnvSetup(
             env, setup, sorted(runs["arch"].unique(), key=arch_sort_key), sorted(int(s) for s in runs["seed"].unique()),
-            sorted(runs["git_rev"].unique()), sorted(runs["capcli"].unique()), evaluation)
+            sorted(runs["git_rev"].unique()), sorted(runs["capcli"].unique()), evaluation,
+            sorted({p for text in runs.get("plugins", ()) for p in str(text).split("; ") if p}))
     return out
 
 
@@ -285,6 +314,8 @@ def render_setups(setups: dict[str, EnvSetup]) -> str:
     add("seeds", lambda s: ", ".join(map(str, s.seeds)))
     add("capcli version, git revision",
         lambda s: "; ".join(s.versions) + ", " + "; ".join(_short_rev(r) for r in s.revisions))
+    if any(s.plugins for s in setups.values()):
+        add("plugin code (version, source)", lambda s: "; ".join(s.plugins) or "none (capcli's own)")
     splits = sorted({sp for s in setups.values() for sp in s.evaluation}, key=lambda sp: list(SPLIT_TITLE).index(sp)
                     if sp in SPLIT_TITLE else 99)
     for split in splits:
