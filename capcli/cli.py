@@ -25,6 +25,7 @@ from capcli.cli_parts import (
     device_option,
     option_values,
     plugin_names,
+    plugin_versions,
     split_option,
     stops_cleanly,
     user_errors,
@@ -153,6 +154,9 @@ def train(
                                help="Retrain runs that are done, failed or corrupt from scratch."),
     extend: bool = typer.Option(False, "--extend",
                                 help="Continue runs to a larger algo.total_steps from their last checkpoint."),
+    accept_plugin_code: bool = typer.Option(
+        False, "--accept-plugin-code",
+        help="Keep the results of runs whose plugin's code changed since they trained (refused otherwise)."),
     cfg: Optional[str] = choice("--cfg", CFG_PARTS, default=None,
                                 help="Print the composed config (job, hydra or all) and exit."),
     store: Optional[Path] = typer.Option(None, "--store", help="Root of the result store (same as store.root=PATH)."),
@@ -177,7 +181,12 @@ def train(
             registry.load_installed()  # every installed plugin is an option of its group (Hydra's "Available options")
 
             command = command_line(overrides or [], {"-m": multirun, "--force": force, "--extend": extend,
-                                    "--store": store, "--config-dir": config_dir, "--objective": objective})
+                                    "--accept-plugin-code": accept_plugin_code, "--store": store,
+                                    "--config-dir": config_dir, "--objective": objective})
+            if accept_plugin_code:  # read by every job, in this process or a launcher's workers
+                from capcli.provenance import ACCEPT_VARIABLE
+
+                os.environ[ACCEPT_VARIABLE] = "1"
             overrides = _store_override(list(overrides or []), store)
             if config_dir is not None:
                 from capcli.orchestration.config import user_config_override
@@ -200,10 +209,13 @@ def train(
 def runs(store: Path = typer.Option(Path("runs"), "--store", help="Root of the result store."),
          as_json: bool = typer.Option(False, "--json", help="One JSON object per run (for scripts).")) -> None:
     """The store as a table: experiment, env, arch, seed, status, steps, last return, updated (plain columns when
-    piped)."""
+    piped); then the plugin code (version, source digest) its runs were trained with."""
     from capcli.store.listing import print_runs
 
     print_runs(checked_store(store), as_json=as_json)
+    if not as_json and store.is_dir():  # the plugin code the runs were trained with (run.json's "plugins")
+        for line in plugin_versions(store):
+            typer.echo(line)
 
 
 # --- evaluate / replay / store -----------------------------------------------------------
