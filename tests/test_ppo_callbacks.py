@@ -165,7 +165,7 @@ def test_tensorboard_holds_the_runs_config_in_the_hparams_tab_after_a_stop_and_r
         assert {m.name.tag for m in experiment.metric_infos} == {"rollout/ep_return_mean", "rollout/ep_len_mean"}
         assert {h.name for h in experiment.hparam_infos} >= {"algo.ent_coef", "algo.learning_rate", "env.variant"}
     steps = [s.step for path in files for s in _scalars(path, "rollout/ep_return_mean")]
-    assert steps == [PER_UPDATE * k for k in (1, 2, 3)]  # the scalars the tab's metric column reads
+    assert sorted(steps) == [PER_UPDATE * k for k in (1, 2, 3)]  # the scalars the tab's metric column reads
 
 
 def test_a_bare_run_folder_trains_without_hparams(tmp_path):

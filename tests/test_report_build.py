@@ -152,8 +152,8 @@ def test_parallel_figures_match_serial(tmp_path):
     curves = pd.DataFrame(columns=["env", "arch", "seed", "step", "return"])
     serial = write_figures(frame, curves, tmp_path / "a", workers=1)
     parallel = write_figures(frame, curves, tmp_path / "b", workers=2)
-    assert [f.path.name for f in serial] == [f.path.name for f in parallel] == ["hsn_new-teams_boxes.png",
-                                                                               "hsn_new-teams_by_step.png"]
+    assert [f.path.name for f in serial] == [f.path.name for f in parallel] == [
+        "hsn_new-teams_boxes.png", "hsn_new-teams_seeds.png", "hsn_new-teams_by_step.png"]
     for f in serial:
         assert (tmp_path / "b" / f.path.name).read_bytes() == f.path.read_bytes()
 

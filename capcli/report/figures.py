@@ -232,22 +232,31 @@ CURVE_PANELS = (("return", "team return (rollout mean)", 1.0), ("quota_met", "% 
 """Training-curve panels: the return for every env, plus the per-episode quota statistics where logged."""
 
 
-def _curve_panels(curves: pd.DataFrame) -> list[tuple[str, str, str, float]]:
+def _curve_panels(curves: pd.DataFrame) -> tuple[list[tuple[str, str, str, float]], list[str]]:
+    """The panels to draw, and a note for each panel left out because it holds no information: a quota
+    statistic with one value in every update of every run (HMT under the paper's rules at a small budget:
+    no episode meets the quota, so 0% and 100 steps throughout). The return is always drawn."""
     envs = [e for e in ENVS if (curves["env"] == e).any()] + sorted(set(curves["env"]) - set(ENVS))
-    panels = []
+    panels, left_out = [], []
     for env in envs:
         rows = curves[curves["env"] == env]
         for column, label, scale in CURVE_PANELS:
-            if column in rows.columns and rows[column].notna().any():
-                panels.append((env, column, label, scale))
-    return panels
+            if column not in rows.columns or not rows[column].notna().any():
+                continue
+            values = pd.to_numeric(rows[column], errors="coerce").dropna() * scale
+            if column != "return" and values.min() == values.max():
+                left_out.append(f"{env_title(env)}'s {label.split(' (')[0]} ({values.iloc[0]:g} in every update of "
+                                f"every run)")
+                continue
+            panels.append((env, column, label, scale))
+    return panels, left_out
 
 
 def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
     if curves.empty:
         return None
     archs = _archs(curves["arch"])
-    panels = _curve_panels(curves)
+    panels, left_out = _curve_panels(curves)
     fig, axes = _grid(1, len(panels))
     top = float(curves["step"].max())
     for ax, (env, column, label, scale) in zip(axes[0], panels):
@@ -277,6 +286,12 @@ def training_figure(curves: pd.DataFrame, path: Path) -> Figure | None:
                   "HMT, the share of episodes that met the quota and the steps to quota (an episode that misses "
                   "the quota counts its full length), each a mean over the episodes finished in an update. Line: "
                   "mean over seeds; band: the range over seeds; drawn over the steps every seed has reached." +
+                  (" Left out, as flat lines that hold no information: " + "; ".join(left_out) + "." if left_out
+                   else "") +
+                  (" No HMT run met the quota in training: under the paper's rules (`env.variant=paper`) a team is "
+                   "paid not to finish, and at a small budget none does (docs/hmt_reward.md); `env.variant=per_unit` "
+                   "with `algo.ent_coef=0.03` learns it." if any(n.startswith(env_title("hmt")) for n in left_out)
+                   else "") +
                   other_files(shown))
 
 

@@ -151,12 +151,12 @@ def other_files(shown: Path) -> str:
 
 
 def step_label(x: float, top: float) -> str:
-    """An env-step tick: '2M', '0.5M' when the axis reaches a million, '200k' when it reaches a thousand."""
+    """An env-step tick: '2M', '0.5M' when the axis reaches a million, '200k' when it reaches ten thousand."""
     if abs(x) < 1e-9 * max(top, 1.0):
         return "0"
     if top >= 1e6:
         return f"{x / 1e6:g}M"
-    if top >= 1e3:
+    if top >= 1e4:
         return f"{x / 1e3:g}k"
     return f"{x:g}"
 
