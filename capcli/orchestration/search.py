@@ -1,9 +1,12 @@
 """``capcli train -m hydra/sweeper=optuna ...``: a hyper-parameter search whose trials are runs in the store.
 
-Hydra's Optuna sweeper (extra ``capcli[tune]``) gives the syntax: ``KEY=interval(LOW,HIGH)``, ``tag(log,
-interval(...))``, ``range()``, ``choice()`` or comma lists, ``hydra.sweeper.params``, ``n_trials``, ``n_jobs``,
-``sampler``, ``storage``, ``study_name``. capcli drives the ask-train-tell loop itself rather than through the
-sweeper's ``sweep()``, because that loop cannot resume (hydra #1679: a rerun asks ``n_trials`` more, and a
+The syntax is that of Hydra's Optuna sweeper: ``KEY=interval(LOW,HIGH)``, ``tag(log, interval(...))``,
+``range()``, ``choice()`` or comma lists, ``hydra.sweeper.params``, ``n_trials``, ``n_jobs``, ``sampler``,
+``storage``, ``study_name``. capcli owns both halves of it that it used (issue 30): the ``hydra/sweeper=optuna``
+config node (``conf/hydra/sweeper/``) and the translation of an override into an Optuna distribution
+(``distribution_of``), so the extra ``capcli[tune]`` is Optuna alone (``optuna>=4,<6``, any SQLAlchemy) and not
+hydra-optuna-sweeper, which caps Optuna below 3. capcli drives the ask-train-tell loop itself rather than through
+the sweeper's ``sweep()``, because that loop cannot resume (hydra #1679: a rerun asks ``n_trials`` more, and a
 killed search's trials stay RUNNING forever) and numbers its jobs from 0 again into the same folders (#3328):
 
 - the study lives in ``STORE/<experiment>/search/optuna.db`` (Optuna's SQLite storage), named after what
@@ -13,7 +16,10 @@ killed search's trials stay RUNNING forever) and numbers its jobs from 0 again i
   setting Optuna asks for twice is trained once (the second is skipped and read from the store);
 - the objective is read from the store (``--objective``: ``train/return`` by default, the training log's
   last value of an episode metric), never from a job's return value, so the study and the store agree;
-- after every batch, ``search/<study>.json`` holds the trials for ``capcli report`` (no Optuna needed to read).
+- after every batch, ``search/<study>.json`` holds the trials for ``capcli report`` (no Optuna needed to read);
+- a study file written by an older Optuna (2.10's schema) is upgraded in place on first use
+  (``RDBStorage.upgrade()``, its trials kept), once, with one message and a copy of the old file beside it;
+  ``optuna-dashboard STORE/<experiment>/search/optuna.db`` shows the study.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from hydra.core.override_parser.types import Override
 
@@ -50,10 +56,9 @@ def wants_search(parsed: Sequence[Override]) -> bool:
 def check_requested(parsed: Sequence[Override], objective: str | None) -> None:
     """Before anything is composed: the extra that a search needs, and ``--objective`` only with a search."""
     if wants_search(parsed):
-        missing = [m for m in ("optuna", "hydra_plugins.hydra_optuna_sweeper") if not _importable(m)]
-        if missing:
-            raise UserError(f"hydra/sweeper=optuna needs Hydra's Optuna sweeper, which is not installed ({missing[0]} "
-                            f"is missing): {TUNE_EXTRA}; nothing was trained")
+        if not _importable("optuna"):
+            raise UserError(f"hydra/sweeper=optuna needs Optuna, which is not installed: {TUNE_EXTRA}; nothing was "
+                            "trained")
         Objective.parse(objective or DEFAULT_OBJECTIVE)
     elif objective is not None:
         raise UserError(f"--objective {objective} is what a search optimises; add hydra/sweeper=optuna and a search "
@@ -72,6 +77,14 @@ def _importable(module: str) -> bool:
 
 def is_search(hydra: Any) -> bool:
     return "optuna" in hydra.sweeper_target.lower()
+
+
+class OptunaSearch:
+    """The ``_target_`` of capcli's ``hydra/sweeper=optuna`` node: it marks a search, which ``search_command``
+    runs; Hydra's own sweep loop is never used, so this is never instantiated."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("capcli runs hydra/sweeper=optuna itself (capcli.orchestration.search.search_command)")
 
 
 @dataclass(frozen=True)
@@ -161,11 +174,72 @@ def _spelled(value: Any) -> str:
     return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
+def distribution_of(override: Override) -> Any:
+    """A sweep override as an Optuna distribution, by the rule of Hydra's Optuna sweeper 1.3 (capcli's own copy):
+
+    - ``choice(a,b)``, ``a,b`` and ``shuffle(range(...))``: ``CategoricalDistribution`` of the values;
+    - ``range(START,STOP[,STEP])``: ``IntDistribution(START, STOP, step)`` (STOP included, as the sweeper had it),
+      ``FloatDistribution(..., step=STEP)`` when any of the three is a float;
+    - ``interval(LOW,HIGH)``: ``IntDistribution`` when both are ints, else ``FloatDistribution``; ``tag(log,
+      interval(...))`` the same with ``log=True``.
+
+    ``UserError`` for what Optuna refuses (a log interval from 0, a bound the wrong way round)."""
+    from hydra.core.override_parser.types import IntervalSweep, RangeSweep, Transformer
+    from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
+
+    value = override.value()
+    try:
+        if override.is_choice_sweep() or (isinstance(value, RangeSweep) and value.shuffle):
+            choices: list[str | int | float | bool | None] = []
+            for choice in override.sweep_iterator(transformer=Transformer.encode):
+                if not isinstance(choice, (str, int, float, bool, type(None))):
+                    raise ValueError(f"a choice is a str, int, float, bool or null, not {type(choice).__name__}")
+                choices.append(choice)
+            return CategoricalDistribution(choices)
+        if isinstance(value, RangeSweep):
+            assert value.start is not None and value.stop is not None
+            if any(isinstance(v, float) for v in (value.start, value.stop, value.step)):
+                return FloatDistribution(value.start, value.stop, step=value.step)
+            return IntDistribution(int(value.start), int(value.stop), step=int(value.step))
+        if isinstance(value, IntervalSweep):
+            assert value.start is not None and value.end is not None
+            log = "log" in value.tags
+            if isinstance(value.start, int) and isinstance(value.end, int):
+                return IntDistribution(value.start, value.end, log=log)
+            return FloatDistribution(value.start, value.end, log=log)
+    except ValueError as err:
+        raise UserError(f"{override.input_line}: not a search space Optuna accepts ({err})") from None
+    raise UserError(f"{override.input_line}: a search varies a key over choice(), range() or interval()")
+
+
+def described(dist: Any) -> str:
+    """A distribution as Optuna 2.10 spelled it (``LogUniformDistribution(high=0.01, low=0.0001)``): what names a
+    study (its digest) and what a study holds as its space, so a search begun under Optuna 2.10 is found again."""
+    name = type(dist).__name__
+    if name == "CategoricalDistribution":
+        return f"CategoricalDistribution(choices={tuple(dist.choices)})"
+    if name == "IntDistribution":
+        return (f"IntLogUniformDistribution(high={dist.high}, low={dist.low}, step=1)" if dist.log else
+                f"IntUniformDistribution(high={dist.high}, low={dist.low}, step={dist.step})")
+    if dist.log:
+        return f"LogUniformDistribution(high={dist.high}, low={dist.low})"
+    if dist.step is not None:
+        return f"DiscreteUniformDistribution(high={dist.high}, low={dist.low}, q={dist.step})"
+    return f"UniformDistribution(high={dist.high}, low={dist.low})"
+
+
+def _suggest(trial: Any, key: str, dist: Any) -> Any:
+    """Optuna's public suggest call for one of ``distribution_of``'s distributions."""
+    if type(dist).__name__ == "CategoricalDistribution":
+        return trial.suggest_categorical(key, dist.choices)
+    if type(dist).__name__ == "IntDistribution":
+        return trial.suggest_int(key, dist.low, dist.high, step=dist.step, log=dist.log)
+    return trial.suggest_float(key, dist.low, dist.high, step=dist.step, log=dist.log)
+
+
 def build_space(hydra: Any, task: Sequence[Override], flags: Sequence[str]) -> Space:
     """The search space from the task's sweep overrides and ``hydra.sweeper.params`` (Hydra's Optuna sweeper's
-    own translation into distributions); ``UserError`` for a key a search cannot vary."""
-    from hydra_plugins.hydra_optuna_sweeper._impl import create_optuna_distribution_from_override
-
+    rule, ``distribution_of``); ``UserError`` for a key a search cannot vary."""
     from capcli.orchestration.launch import parse
 
     sweeper = hydra.master.hydra.sweeper
@@ -184,7 +258,7 @@ def build_space(hydra: Any, task: Sequence[Override], flags: Sequence[str]) -> S
         if not (key.split(".")[0] in ("algo", "arch", "env") and "." in key or key in SEARCHABLE_GROUPS):
             raise UserError(f"{override.input_line}: a search varies algo.*, arch.* or env.* keys (or arch=, algo=); "
                             f"give {key} one value (a search compares trials of one experiment, env and seed)")
-        distributions[key] = create_optuna_distribution_from_override(override)
+        distributions[key] = distribution_of(override)
     if not distributions:
         raise UserError("hydra/sweeper=optuna needs a search space: e.g. algo.ent_coef=tag(log,interval(0.001,0.1)) "
                         "or arch.hidden=choice(32,64,128)")
@@ -210,17 +284,19 @@ def search_command(hydra: Any, task: Sequence[Override], flags: Sequence[str], o
     direction = _direction(hydra, objective)
     shared = sorted(o for o in space.fixed if not o.lstrip("+~").startswith("store."))  # a moved store is the same
     identity = {"env": first.env.name, "seed": first.seed, "fixed": shared,
-                "space": {k: repr(d) for k, d in sorted(space.distributions.items())}, "objective": objective.text,
+                "space": {k: described(d) for k, d in sorted(space.distributions.items())}, "objective": objective.text,
                 "direction": direction}
     digest = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:8]
     name = str(sweeper.get("study_name") or f"{first.env.name}.{first.arch.name}.{digest}")
     folder = Path(first.store.root) / first.experiment.name / SEARCH_DIR
     open_folder(hydra_dir)
     folder.mkdir(parents=True, exist_ok=True)
-    storage = str(sweeper.get("storage") or f"sqlite:///{(folder / STORAGE_FILE).resolve()}")
+    own_file = folder / STORAGE_FILE
+    storage = str(sweeper.get("storage") or f"sqlite:///{own_file.resolve()}")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
-        study = optuna.create_study(study_name=name, storage=storage, sampler=_sampler(sweeper, name, storage),
+        rdb = open_storage(storage, own_file if not sweeper.get("storage") else None)
+        study = optuna.create_study(study_name=name, storage=rdb, sampler=_sampler(sweeper, name, rdb),
                                     direction=direction, load_if_exists=True)
     except Exception as err:  # a cut, overwritten or zeroed optuna.db, or a folder in its place (SQLAlchemy's)
         if not type(err).__module__.startswith("sqlalchemy"):
@@ -268,7 +344,52 @@ def search_command(hydra: Any, task: Sequence[Override], flags: Sequence[str], o
     return code
 
 
-def _sampler(sweeper: Any, name: str, storage: str) -> Any:
+def open_storage(url: str, own_file: Path | None) -> Any:
+    """Optuna's RDB storage at ``url``. A study file that an older Optuna wrote (2.10's schema, before Optuna 3's
+    distributions) is upgraded in place when it is the search's own file (``own_file``), with one message and a
+    copy of the old file beside it (``optuna.db.v2.6.0.a.bak``: older Optuna reads only that); a storage the user
+    named is not changed behind their back: ``UserError`` naming ``optuna storage upgrade``."""
+    import logging
+    import shutil
+    import sys
+    import warnings
+
+    import optuna
+    from optuna.storages import RDBStorage
+
+    storage = RDBStorage(url, skip_compatibility_check=True)
+    current, head = storage.get_current_version(), storage.get_head_version()
+    if current == head:
+        return storage
+    if current not in storage.get_all_versions():
+        raise UserError(f"the search's storage {url} was written by a newer Optuna (schema {current}) than this "
+                        "one; upgrade Optuna (pip install -U optuna) to go on with it")
+    if own_file is None:
+        raise UserError(f"the search's storage {url} was written by an older Optuna (schema {current}); upgrade it "
+                        f"with `optuna storage upgrade --storage '{url}'` (it keeps the trials), then rerun")
+    backup = own_file.with_name(f"{own_file.name}.{current}.bak")
+    shutil.copy2(own_file, backup)
+    # the migration's INFO lines and deprecation warnings are Alembic's and Optuna's, not the user's news; a handler
+    # on the root logger also keeps Optuna's migration script from calling logging.config.fileConfig, which would
+    # reconfigure (and disable) every logger of this process
+    root, alembic, quiet = logging.getLogger(), logging.getLogger("alembic"), logging.NullHandler()
+    level = alembic.level
+    root.addHandler(quiet)
+    alembic.setLevel(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            storage.upgrade()
+    finally:
+        alembic.setLevel(level)
+        root.removeHandler(quiet)
+    trials = sum(s.n_trials for s in optuna.get_all_study_summaries(storage))
+    print(f"search: {own_file} was written by an older Optuna (schema {current}); upgraded to this Optuna's "
+          f"({head}), its {trials} trials kept; the old file is kept as {backup.name}", file=sys.stderr)
+    return RDBStorage(url)
+
+
+def _sampler(sweeper: Any, name: str, storage: Any) -> Any:
     """The configured sampler; a seeded one resumed is seeded past the trials the study holds, because the same
     seed would ask for the settings of the first trials again (each trained once, but the search gains nothing)."""
     import optuna
@@ -287,11 +408,17 @@ def _sampler(sweeper: Any, name: str, storage: str) -> Any:
     return instantiate(config)
 
 
-def _direction(hydra: Any, objective: Objective) -> str:
+def _direction(hydra: Any, objective: Objective) -> Literal["minimize", "maximize"]:
     """The metric's own direction (return: maximize), unless ``hydra.sweeper.direction`` was given."""
     given = [o for o in hydra.master.hydra.overrides.hydra if str(o).startswith("hydra.sweeper.direction=")]
     if given:
-        return str(hydra.master.hydra.sweeper.direction).lower().replace("direction.", "")
+        direction = str(hydra.master.hydra.sweeper.direction).lower().replace("direction.", "")
+        if direction == "minimize":
+            return "minimize"
+        if direction == "maximize":
+            return "maximize"
+        raise UserError(f"hydra.sweeper.direction={direction}: give minimize or maximize (or leave it out: "
+                        f"{objective.text}'s own direction)")
     return "maximize" if objective.higher_is_better() else "minimize"
 
 
@@ -328,7 +455,7 @@ def _next_batch(study: Any, space: Space, n_trials: int, n_jobs: int) -> list[An
     while len(batch) < n_jobs and room > 0:
         trial = study.ask()
         for key, dist in space.distributions.items():
-            trial._suggest(key, dist)  # as Hydra's sweeper does: the distributions are its, not a user function's
+            _suggest(trial, key, dist)
         batch.append(_frozen(study, trial.number))
         room -= 1
     return batch
@@ -382,7 +509,8 @@ def write_summary(study: Any, folder: Path, space: Space, objective: Objective, 
     best = max(done, key=lambda t: t["value"] if maximize else -t["value"]) if done else None
     record = {"study": study.study_name, "storage": storage, "objective": objective.text,
               "direction": study.direction.name.lower(), "fixed": space.fixed,
-              "space": {k: {"distribution": type(d).__name__, **_bounds(d)} for k, d in space.distributions.items()},
+              "space": {k: {"distribution": described(d).partition("(")[0], **_bounds(d)}
+                        for k, d in space.distributions.items()},
               "trials": trials, "best": best}
     path = folder / f"{study.study_name}.json"
     atomic_write_json(path, record)
@@ -390,7 +518,9 @@ def write_summary(study: Any, folder: Path, space: Space, objective: Objective, 
 
 
 def _bounds(dist: Any) -> dict[str, Any]:
-    return {"choices": list(dist.choices)} if hasattr(dist, "choices") else {"low": dist.low, "high": dist.high}
+    if hasattr(dist, "choices"):
+        return {"choices": list(dist.choices)}
+    return {"low": dist.low, "high": dist.high, "log": bool(dist.log), "step": dist.step}
 
 
 def _print_best(study: Any, name: str, storage: str, n_trials: int) -> None:

@@ -3,7 +3,8 @@ objective against each searched key.
 
 ``orchestration.search`` writes ``STORE/<experiment>/search/<study>.json`` after every batch of trials (the
 study itself is Optuna's SQLite file beside it); the report reads that file, so it needs neither Optuna nor
-the extra that the search did.
+the extra that the search did. A summary names each distribution as Optuna 2.10 did (``LogUniformDistribution``),
+and since Optuna 4 also says ``log`` and ``step``; summaries of either age read the same.
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ def draw(search: dict[str, Any], path: Path) -> None:
         if categorical:
             ax.set_xticks(range(len(ticks)), ticks)
         else:  # the whole range searched, so the points show where in it the trials fell
-            if "Log" in spec.get("distribution", ""):
+            if spec.get("log") or "Log" in spec.get("distribution", ""):  # "log" since Optuna 4; 2.10 named it
                 from matplotlib.ticker import NullFormatter
 
                 ax.set_xscale("log")

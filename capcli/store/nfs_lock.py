@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -147,6 +148,31 @@ def describe_holder(path: str | Path) -> str:
     return f"pid {fields['pid']} on {host}"
 
 
+def host_name() -> str:
+    """This host as filelock's ``SoftFileLease`` spells it in its markers (filelock 4.7's rule, owned here rather
+    than imported from its private ``filelock._identity``): the hostname, bytes outside printable ASCII and ``?``
+    escaped as ``?xx``, then ``?pidns-<inode>`` outside the initial pid namespace (containers that share a hostname
+    but not pids), cut to 253 characters with a digest of the rest. Were filelock to change its spelling, this
+    host's markers would look foreign: a dead holder here would be taken over after one lease instead of at once
+    (and listed as running meanwhile), never wrongly; tests/test_lock_host.py compares the two spellings."""
+    import hashlib
+
+    verbatim = set(range(0x21, 0x7F)) - {ord("?")}
+    namespace = initial = 0xEFFFFFFC  # Linux's inode of the initial pid namespace
+    if sys.platform in ("linux", "android"):
+        try:
+            namespace = Path("/proc/self/ns/pid").stat().st_ino
+        except OSError:
+            pass
+    raw = socket.gethostname().encode("utf-8", "surrogateescape")
+    name = "".join(chr(b) if b in verbatim else f"?{b:02x}" for b in raw)
+    name += "" if namespace == initial else f"?pidns-{namespace:x}"
+    if len(name) > 253:
+        keep = 253 - 8 - 1
+        name = f"{name[:keep]}-{hashlib.sha256(name[keep:].encode()).hexdigest()[:8]}"
+    return name or "?"
+
+
 class LeaseLock:
     """An exclusive lease on ``path`` for one holder at a time, across hosts of a shared file system.
 
@@ -165,8 +191,6 @@ class LeaseLock:
                                     heartbeat_interval=heartbeat_interval, thread_local=False)
 
     def _foreign_host(self) -> bool:
-        from filelock._identity import host_name  # the same spelling filelock writes in its markers
-
         host = read_holder(self.path).get("host")
         return host is not None and host != host_name()
 
@@ -211,8 +235,6 @@ def lease_is_held(path: str | Path) -> bool:
     fields = read_holder(path)
     if not fields:
         return False
-    from filelock._identity import host_name
-
     if fields.get("host") != host_name():
         return True
     try:

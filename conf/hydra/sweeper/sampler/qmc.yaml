@@ -1,0 +1,4 @@
+_target_: optuna.samplers.QMCSampler
+seed: null
+qmc_type: sobol
+scramble: true
