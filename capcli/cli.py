@@ -33,10 +33,15 @@ from capcli.cli_parts import (
 from capcli.errors import UserError
 
 # Typer 0.29 shows every bool option with a type (`--force <bool>`, even `--help <bool>`); a flag takes
-# no value, so its help shows the flag alone.
-_display_type = TyperOption.display_type_rich
-# (a patch of Typer's own method, on purpose: the one type: ignore of its kind)
-TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else _display_type(self, ctx)  # type: ignore[method-assign]
+# no value, so its help shows the flag alone. A patch of Typer's private method, applied only where a Typer has
+# it (any typer>=0.29.3 installs; without the method the help just shows the type).
+_display_type = getattr(TyperOption, "display_type_rich", None)
+if _display_type is not None:
+    def _flag_alone(self, ctx, shown=_display_type):
+        return None if getattr(self, "is_flag", False) else shown(self, ctx)
+
+    # (on purpose: the one type: ignore of its kind)
+    TyperOption.display_type_rich = _flag_alone  # type: ignore[method-assign]
 
 HELP = {"help_option_names": ["-h", "--help"]}
 
@@ -317,6 +322,9 @@ def export_mlflow(
     tracking_uri: Optional[str] = typer.Option(
         None, "--tracking-uri",
         help="Any MLflow tracking URI (default: sqlite under each experiment's folder, STORE/<experiment>/mlflow/)."),
+    with_episodes: bool = typer.Option(
+        False, "--with-episodes",
+        help="Copy each run's episode files into its MLflow artifacts (default: linked by a tag)."),
 ) -> None:
     """Each run as an MLflow run (params: the config; metrics: the training log and the evaluation summaries),
     one MLflow experiment per capcli experiment; re-runnable: unchanged runs are left alone (extra capcli\\[mlflow])."""
@@ -324,7 +332,7 @@ def export_mlflow(
 
     from capcli.report.mlflow_export import default_uri, export_store
 
-    done = export_store(checked_store(store), experiment, tracking_uri)
+    done = export_store(checked_store(store), experiment, tracking_uri, with_episodes)
     for item in done:
         if item.action == "skipped":
             typer.echo(f"skipped {item.run}: {item.note}", err=True)
