@@ -8,10 +8,19 @@ retrained, evaluated again) by a fresh MLflow run, deleting the old one, because
 param or a logged metric value. Either way each capcli run has exactly one active MLflow run.
 
 An MLflow run holds: params = the run's config.yaml flattened (``algo.ent_coef``); metrics = every numeric
-column of the training log (``rollout/ep_return_mean`` ...) at its env step, and for each evaluated split
-``eval/<split>/<metric>`` (the mean over the split's episodes of that team size) at step = team size; tags =
-the run's identity, status and git revision. Chosen over a logger during training: the store already holds
-every number, and an export works on stores trained before it existed, or on another machine.
+column of the training log (``rollout/ep_return_mean`` ...) at its env step, and for each evaluated split and
+team size ``eval/<split>/<metric>/size_<n>`` (the mean over that size's episodes), at step = the env steps the
+run trained (MLflow's step is training progress; the team size is in the name); tags = the run's identity,
+status and git revision, and ``capcli.episodes.<split>``: where its episode file lies (linked, not copied;
+``--with-episodes`` copies them in as artifacts); artifacts = its config.yaml, run.json and training log
+(``train/progress.csv``). The experiment's report, when one was built (``STORE/<experiment>/report``: REPORT.md,
+claims.md and its figures), is one more MLflow run of the experiment, ``<experiment>/report`` (tag
+``capcli.kind=report``). Chosen over a logger during training: the store already holds every number, and an
+export works on stores trained before it existed, or on another machine.
+
+An export that did not finish (killed, or its tracking server gone mid-way: issue 29) leaves an MLflow run with
+no ``capcli.fingerprint``: the tag is written last, after every param, metric and artifact, so the next export
+redoes that run rather than calling it unchanged.
 
 The default tracking store is SQLite under the experiment's folder (``STORE/<experiment>/mlflow/mlflow.db``;
 MLflow 3 refuses its old file store); ``--tracking-uri`` takes any MLflow URI (a server, another database).
@@ -34,6 +43,11 @@ from capcli.store.runs import STEP_KEY, RunDir, find_runs
 MLFLOW_EXTRA = "pip install 'capcli[mlflow]'"
 RUN_TAG = "capcli.run"
 FINGERPRINT_TAG = "capcli.fingerprint"
+KIND_TAG = "capcli.kind"
+EPISODES_TAG = "capcli.episodes."
+REPORT_DIR = "report"  # as `capcli report` names an experiment's report folder
+REPORT_FILES = ("REPORT.md", "claims.md")
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 BATCH = 1000  # MLflow's most metrics in one log_batch
 STATUS = {"done": "FINISHED", "failed": "FAILED", "interrupted": "KILLED", "running": "RUNNING"}
 
@@ -41,7 +55,7 @@ STATUS = {"done": "FINISHED", "failed": "FAILED", "interrupted": "KILLED", "runn
 @dataclass(frozen=True)
 class Exported:
     run: str
-    action: str  # created, replaced, unchanged, skipped
+    action: str  # created, replaced, redone (the last export of it did not finish), unchanged, skipped
     mlflow_run_id: str = ""
     note: str = ""
 
@@ -50,8 +64,10 @@ def default_uri(store: Path, experiment: str) -> str:
     return f"sqlite:///{(Path(store) / experiment / 'mlflow' / 'mlflow.db').resolve()}"
 
 
-def export_store(store: Path, experiment: str | None = None, tracking_uri: str | None = None) -> list[Exported]:
-    """Export every experiment of the store (or ``experiment``); one MLflow experiment each."""
+def export_store(store: Path, experiment: str | None = None, tracking_uri: str | None = None,
+                 with_episodes: bool = False) -> list[Exported]:
+    """Export every experiment of the store (or ``experiment``); one MLflow experiment each. ``with_episodes``:
+    copy each run's episode files into its artifacts (by default they are linked by a tag)."""
     try:
         from mlflow import MlflowClient
     except ImportError:
@@ -75,10 +91,39 @@ def export_store(store: Path, experiment: str | None = None, tracking_uri: str |
         artifacts = None if tracking_uri else (store / name / "mlflow" / "artifacts").resolve().as_uri()
         experiment_id = found.experiment_id if found is not None else client.create_experiment(
             name, artifact_location=artifacts)
-        existing = {r.data.tags.get(RUN_TAG): r for r in _all_runs(client, experiment_id)}
+        existing: dict[str, list[Any]] = {}
+        for found_run in _all_runs(client, experiment_id):
+            existing.setdefault(found_run.data.tags.get(RUN_TAG, ""), []).append(found_run)
         for run in find_runs(store, experiment=name):
-            done.append(export_run(client, experiment_id, run, existing.get(run.name)))
+            done.append(export_run(client, experiment_id, run, _one(client, existing.get(run.name, [])),
+                                   with_episodes))
+        report = store / name / REPORT_DIR
+        if (report / "REPORT.md").is_file():
+            done.append(export_report(client, experiment_id, name, report,
+                                      _one(client, existing.get(f"{name}/{REPORT_DIR}", []))))
     return done
+
+
+def _one(client: Any, runs: list[Any]) -> Any | None:
+    """The MLflow run that stands for a capcli run: a finished export if there is one (the others, left by an
+    export that was cut off, are deleted), else any (to be redone)."""
+    if not runs:
+        return None
+    runs = sorted(runs, key=lambda r: (FINGERPRINT_TAG in r.data.tags, r.info.start_time or 0), reverse=True)
+    for extra in runs[1:]:
+        client.delete_run(extra.info.run_id)
+    return runs[0]
+
+
+def _previous(client: Any, old: Any | None, fingerprint: str) -> str | None:
+    """``unchanged``, or None after deleting ``old`` (it is replaced, or redone when its export did not finish)."""
+    if old is None:
+        return None
+    held = old.data.tags.get(FINGERPRINT_TAG)
+    if held == fingerprint:
+        return "unchanged"
+    client.delete_run(old.info.run_id)  # MLflow keeps it as deleted; a replacement follows
+    return "replaced" if held else "redone"
 
 
 def _all_runs(client: Any, experiment_id: str) -> Iterator[Any]:
@@ -91,22 +136,24 @@ def _all_runs(client: Any, experiment_id: str) -> Iterator[Any]:
             return
 
 
-def export_run(client: Any, experiment_id: str, run: RunDir, old: Any | None) -> Exported:
-    """One capcli run as one MLflow run: created, replaced (the store changed since), or left unchanged."""
+def export_run(client: Any, experiment_id: str, run: RunDir, old: Any | None, with_episodes: bool = False) -> Exported:
+    """One capcli run as one MLflow run: created, replaced (the store changed since), redone (the export before
+    did not finish), or left unchanged."""
     try:
         record, config = run.read_run_json(), run.config()
     except UserError as err:
         return Exported(run.name, "skipped", note=str(err))
-    fingerprint = _fingerprint(run)
-    if old is not None and old.data.tags.get(FINGERPRINT_TAG) == fingerprint:
+    fingerprint = _fingerprint(run, with_episodes)
+    previous = _previous(client, old, fingerprint)
+    if previous == "unchanged" and old is not None:
         return Exported(run.name, "unchanged", old.info.run_id)
-    if old is not None:
-        client.delete_run(old.info.run_id)  # MLflow keeps it as deleted; a replacement follows
     started = _millis(record.get("started")) or int(time.time() * 1000)
-    tags = {RUN_TAG: run.name, FINGERPRINT_TAG: fingerprint, "capcli.experiment": run.experiment,
+    episodes = _episode_files(run)
+    tags = {RUN_TAG: run.name, KIND_TAG: "run", "capcli.experiment": run.experiment,
             "capcli.env": run.env, "capcli.arch": run.arch, "capcli.seed": str(run.seed),
             "capcli.setting": run.setting, "capcli.status": run.status, "capcli.steps": str(record.get("steps", 0)),
-            "mlflow.source.git.commit": str(record.get("git_rev", ""))}
+            "mlflow.source.git.commit": str(record.get("git_rev", "")),
+            **{f"{EPISODES_TAG}{path.stem}": path.resolve().as_uri() for path in episodes}}
     created = client.create_run(experiment_id, start_time=started, tags=tags, run_name=run.name)
     run_id = created.info.run_id
     from mlflow.entities import Metric, Param
@@ -114,14 +161,47 @@ def export_run(client: Any, experiment_id: str, run: RunDir, old: Any | None) ->
     params = [Param(k, str(v)[:6000]) for k, v in sorted(flatten(config).items())]
     for i in range(0, len(params), 100):
         client.log_batch(run_id, params=params[i:i + 100])
+    trained = int(record.get("steps") or 0)
     metrics = [Metric(k, v, started + int(t * 1000), step) for k, v, t, step in _training_metrics(run)]
-    metrics += [Metric(k, v, started, step) for k, v, step in _evaluation_metrics(run)]
+    metrics += [Metric(k, v, started, trained) for k, v in _evaluation_metrics(run)]
     for i in range(0, len(metrics), BATCH):
         client.log_batch(run_id, metrics=metrics[i:i + BATCH])
+    for path in (run.config_path, run.run_json_path):
+        if path.is_file():
+            client.log_artifact(run_id, str(path))
+    if run.progress_csv.is_file():
+        client.log_artifact(run_id, str(run.progress_csv), artifact_path="train")
+    if with_episodes:
+        for path in episodes:
+            client.log_artifact(run_id, str(path), artifact_path="episodes")
     status = STATUS.get(run.status, "FAILED")
     if status != "RUNNING":
         client.set_terminated(run_id, status=status, end_time=_millis(record.get("finished")) or None)
-    return Exported(run.name, "replaced" if old is not None else "created", run_id)
+    client.set_tag(run_id, FINGERPRINT_TAG, fingerprint)  # last: the mark of an export that finished
+    return Exported(run.name, previous or "created", run_id)
+
+
+def export_report(client: Any, experiment_id: str, experiment: str, folder: Path, old: Any | None) -> Exported:
+    """The experiment's report (REPORT.md, claims.md, its figures) as the MLflow run ``<experiment>/report``."""
+    files = [folder / n for n in REPORT_FILES if (folder / n).is_file()]
+    files += sorted(p for p in folder.iterdir() if p.suffix in FIGURE_SUFFIXES and p.is_file())
+    digest = hashlib.sha256()
+    for path in files:
+        stat = path.stat()
+        digest.update(f"{path.name}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+    fingerprint = digest.hexdigest()[:16]
+    name = f"{experiment}/{REPORT_DIR}"
+    previous = _previous(client, old, fingerprint)
+    if previous == "unchanged" and old is not None:
+        return Exported(name, "unchanged", old.info.run_id)
+    created = client.create_run(experiment_id, tags={RUN_TAG: name, KIND_TAG: "report",
+                                                     "capcli.experiment": experiment}, run_name=name)
+    run_id = created.info.run_id
+    for path in files:
+        client.log_artifact(run_id, str(path), artifact_path=None if path.suffix == ".md" else "figures")
+    client.set_terminated(run_id, status="FINISHED")
+    client.set_tag(run_id, FINGERPRINT_TAG, fingerprint)
+    return Exported(name, previous or "created", run_id)
 
 
 def flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -173,16 +253,25 @@ def evaluation_means(path: Path) -> dict[tuple[str, int], float]:
     return means
 
 
-def _evaluation_metrics(run: RunDir) -> Iterator[tuple[str, float, int]]:
-    for path in sorted(run.eval_dir.glob("*.mcap")) if run.eval_dir.is_dir() else []:
+def _episode_files(run: RunDir) -> list[Path]:
+    return sorted(run.eval_dir.glob("*.mcap")) if run.eval_dir.is_dir() else []
+
+
+def eval_metric(split: str, column: str, size: int) -> str:
+    """An evaluation metric's MLflow name: the team size in the name, since MLflow's step is training progress."""
+    return f"eval/{split}/{column}/size_{size}"
+
+
+def _evaluation_metrics(run: RunDir) -> Iterator[tuple[str, float]]:
+    for path in _episode_files(run):
         for (column, size), value in evaluation_means(path).items():
-            yield f"eval/{path.stem}/{column}", value, size
+            yield eval_metric(path.stem, column, size), value
 
 
-def _fingerprint(run: RunDir) -> str:
+def _fingerprint(run: RunDir, with_episodes: bool = False) -> str:
     """What an MLflow run was made from: the config, the run record's outcome, the training log and the episode
-    files (by size and time: re-evaluating rewrites them)."""
-    digest = hashlib.sha256()
+    files (by size and time: re-evaluating rewrites them), and whether those were copied in."""
+    digest = hashlib.sha256(b"episodes copied" if with_episodes and _episode_files(run) else b"")
     for path in (run.config_path, run.progress_csv):
         digest.update(path.read_bytes() if path.exists() else b"-")
     record = run.read_run_json()
