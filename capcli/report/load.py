@@ -196,11 +196,17 @@ def _map(fn, jobs: list) -> list:
 
 
 def _read_one(job: tuple[RunDir, str]) -> tuple[str, object]:
-    """One file -> ("ok", Arrow table) or ("error", message); runs in a worker process."""
+    """One file -> ("ok", Arrow table) or ("error", what is wrong with it, one sentence that reads well after
+    "skipped unreadable episode file <path>: "); runs in a worker process."""
+    path = job[0].eval_path(job[1])
     try:
         return "ok", read_episode_file(*job)
-    except Exception as err:  # any failure of one file is that file's, named
-        return "error", f"{type(err).__name__}: {err}"
+    except UserError as err:  # capcli's own sentence, which names the file already
+        text = str(err)
+        return "error", text[len(f"{path}: "):] if text.startswith(f"{path}: ") else text
+    except Exception as err:  # any other failure of one file is that file's, said in words, never raw
+        return "error", (f"its content is not what capcli writes in an episode file (reading it raised "
+                         f"{type(err).__name__}: {str(err)[:160]}); re-evaluate the run with `capcli evaluate --force`")
 
 
 def read_episode_file(run: RunDir, split: str) -> tuple[pa.Table, dict]:
@@ -212,8 +218,8 @@ def read_episode_file(run: RunDir, split: str) -> tuple[pa.Table, dict]:
     settings = eval_settings(metadata)
     table = _with_identity(table, run, split) if table.num_rows else table
     if problem := _non_finite(table):
-        raise ValueError(f"{problem}, and a score that is not a number cannot be averaged: re-evaluate the run "
-                         "with `capcli evaluate --force`")
+        raise UserError(f"{path}: {problem}, and a score that is not a number cannot be averaged: re-evaluate the "
+                        "run with `capcli evaluate --force`")
     per_size = (pc.value_counts(table["team_size"]).to_pylist() if table.num_rows else [])
     facts = {"episodes": table.num_rows, "expected": expected_episodes(metadata),
              "repaired_from": metadata.get("repaired_from") or None,
@@ -265,12 +271,33 @@ def _with_identity(table: pa.Table, run: RunDir, split: str) -> pa.Table:
         column = table[key]
         table = table.set_column(table.column_names.index(key), key,
                                  pa.array([value] * table.num_rows, column.type))
-    sizes = table["team_size"]  # a file without team sizes cannot be reported: KeyError names it
+    if "team_size" not in table.column_names:  # a file without team sizes cannot be reported
+        raise UserError(f"{run.eval_path(split)}: its /episode summaries have no team_size, so its episodes cannot "
+                        "be counted by team size; re-evaluate the run with `capcli evaluate --force`")
+    sizes = table["team_size"]
     if sizes.null_count:
-        raise ValueError(f"{sizes.null_count} episode(s) without a team_size")
+        raise UserError(f"{run.eval_path(split)}: {sizes.null_count} of its /episode summaries have no team_size; "
+                        "re-evaluate the run with `capcli evaluate --force`")
     table = table.set_column(table.column_names.index("team_size"), "team_size", sizes.cast(pa.int64()))
     # the run folder (runs of one env, arch and seed differ in their sweep setting: report --compare)
     return table.append_column("run", pa.array([run.name] * table.num_rows, pa.string()))
+
+
+def _log_problem(err: Exception) -> str:
+    """What is wrong with a training log that cannot be read, in words (pandas' and Python's own texts are
+    given in brackets, never alone)."""
+    import pandas as pd
+
+    if isinstance(err, pd.errors.EmptyDataError):
+        return "it is empty (not even its header line); retrain the run with `capcli train --force`"
+    if isinstance(err, UnicodeDecodeError):
+        return (f"it is not UTF-8 text (byte {err.start} is {err.object[err.start:err.start + 1]!r}), so it is not "
+                "the CSV table capcli writes; retrain the run with `capcli train --force`")
+    if isinstance(err, OSError):
+        return f"it cannot be read ({err.strerror or err})"
+    detail = " ".join(str(err).split())[:160]
+    return (f"it is not the CSV table capcli writes, one row per update under one header ({detail}); retrain the "
+            "run with `capcli train --force`")
 
 
 CURVE_METRICS = ("quota_met", "steps_to_quota")
@@ -291,7 +318,7 @@ def _read_curves(runs: list[RunDir], data: StoreData) -> pd.DataFrame:
         try:
             curve, cut = read_training_log(path, usecols=lambda c: c in columns)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError) as err:
-            message = f"skipped unreadable training log {path}: {err}"
+            message = f"skipped unreadable training log {path}: {_log_problem(err)}"
             log.warning(message)
             data.warnings.append(message)
             continue

@@ -93,11 +93,13 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
             f.flush()
             os.fsync(f.fileno())
         publish(tmp, path)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(err, OSError) and not err.filename:  # a full disk's ENOSPC at flush or fsync names no file
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
 
 

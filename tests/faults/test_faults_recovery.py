@@ -134,13 +134,14 @@ BROKEN_DBS = {
 @pytest.mark.parametrize("case", list(BROKEN_DBS))
 def test_a_broken_optuna_db_is_one_message(tmp_path, case):
     pytest.importorskip("optuna")
-    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
     store = tmp_path / "store"
     db = store / "smoke" / "search" / "optuna.db"
     db.parent.mkdir(parents=True)
     BROKEN_DBS[case](db)
     result = cli("train", "-m", "hydra/sweeper=optuna", "experiment=smoke", "env=hsn", "arch=ca_mlp",
                  f"store.root={store}", "algo.learning_rate=interval(0.0001,0.001)", "hydra.sweeper.n_trials=1")
+    if "needs Hydra's Optuna sweeper" in result.output:  # a capcli whose search still runs on that plugin
+        pytest.skip("the search needs hydra-optuna-sweeper here, which is not installed")
     assert result.exit_code == 2, result.output
     assert "cannotbereadasanOptunastudydatabase" in flat_text(result.output), result.output
     no_traceback(result)

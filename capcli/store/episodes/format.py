@@ -117,7 +117,26 @@ def metadata_values(strings: dict[str, str]) -> dict[str, Any]:
     for key in ("config", "world", "teams", "env_seeds"):
         if out.get(key) is not None and not isinstance(out[key], dict):
             raise ValueError(f"{key} is {str(out[key])[:60]!r}, not a mapping")
+    # one level further, what the readers index into (a list where a mapping belongs was an AttributeError)
+    sizes = out.get("sizes")
+    if sizes is not None and (not isinstance(sizes, list) or not all(_is_int(v) for v in sizes)):
+        raise ValueError(f"sizes is {str(sizes)[:60]!r}, not a list of team sizes")
+    for size, team in (out.get("teams") or {}).items():
+        if not isinstance(team, dict):
+            raise ValueError(f"teams[{size!r}] is {str(team)[:60]!r}, not a mapping of capabilities and ids")
+        for part in ("capabilities", "ids"):
+            if part in team and not isinstance(team[part], list):
+                raise ValueError(f"teams[{size!r}].{part} is {str(team[part])[:60]!r}, not a list")
+    for size, seed in (out.get("env_seeds") or {}).items():
+        if not _is_int(seed):
+            raise ValueError(f"env_seeds[{size!r}] is {str(seed)[:60]!r}, not an integer")
+    if "stochastic" in out and not isinstance(out["stochastic"], bool):
+        raise ValueError(f"stochastic is {str(out['stochastic'])[:60]!r}, not true or false")
     return out
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 class EpisodeMetadataError(UserError):

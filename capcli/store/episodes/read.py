@@ -202,7 +202,7 @@ def read_episode_table(path: str | Path) -> pa.Table:
     with _Reader(path) as reader:
         meta = reader.metadata()
         messages = reader.all_messages(EPISODE_TOPIC)
-    table = _parse_messages(messages)
+    table = _parse_messages(messages, Path(path))
     _check_numbers(table, Path(path))
     for key in IDENTITY_COLUMNS:
         value = meta.get(key)
@@ -241,7 +241,7 @@ def _json_value(value: Any) -> Any:
         return value
 
 
-def _parse_messages(messages: list[bytes]) -> pa.Table:
+def _parse_messages(messages: list[bytes], path: Path) -> pa.Table:
     import pyarrow as pa
     import pyarrow.json as pj
 
@@ -250,10 +250,29 @@ def _parse_messages(messages: list[bytes]) -> pa.Table:
     try:
         table = pj.read_json(io.BytesIO(b"\n".join(messages)))
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):  # NaN / Infinity, ragged values, ...
-        return _table_from_rows([json.loads(data) for data in messages])
+        return _table_from_rows(_objects(messages, path))
     if table.num_rows != len(messages) or any(_inferred_from_text(f.type) for f in table.schema):
-        return _table_from_rows([json.loads(data) for data in messages])
+        return _table_from_rows(_objects(messages, path))
     return table
+
+
+def _objects(messages: list[bytes], path: Path) -> list[dict[str, Any]]:
+    """Each ``/episode`` message decoded; ``UserError`` naming the file and the message that is not a JSON
+    object (a list there was a TypeError deep in the table builder)."""
+    out = []
+    for k, data in enumerate(messages):
+        try:
+            value = json.loads(data)
+        except ValueError as err:
+            raise UserError(f"{path}: /episode message {k} is not JSON ({err}); the file was not written by capcli "
+                            "as it is: re-run the evaluation with --force") from None
+        if not isinstance(value, dict):
+            kinds = {list: "an array", str: "text", bool: "true or false", type(None): "null"}
+            kind = kinds.get(type(value), "a number")
+            raise UserError(f"{path}: /episode message {k} is {kind}, not a JSON object; the file was not written by "
+                            "capcli as it is: re-run the evaluation with --force")
+        out.append(value)
+    return out
 
 
 def _inferred_from_text(t: pa.DataType) -> bool:
