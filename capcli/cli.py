@@ -251,6 +251,9 @@ def evaluate(
         "into eval/<split>@comm_radius=R.mcap; `report --compare` shows it beside the split."),
     device: str = device_option(help="Where it runs (auto: CUDA where there is one)."),
     jobs: int = typer.Option(1, "--jobs", min=1, help="Runs evaluated at a time, one process each (one per core)."),
+    on_env: Optional[str] = typer.Option(
+        None, "--on-env", metavar="ENV", help="Evaluate each run on this env instead of its own, when the layouts "
+        "are compatible (what the target lacks fixed: docs/extending.md), into eval/<split>@env=ENV.mcap."),
 ) -> None:
     """Zero-shot evaluation of every finished run on a split's teams, into eval/<split>.mcap."""
     from capcli.evaluation import EvalOptions, evaluate_store
@@ -266,7 +269,7 @@ def evaluate(
             split=one, store=store, experiment=experiment, env=env, arch=arch,
             sizes=_csv_ints(sizes, "--sizes"), teams=teams, episodes=episodes, split_seed=split_seed,
             stochastic=stochastic, scene=scene, steps=steps, force=force, comm_radius=comm_radius, device=device,
-            jobs=jobs,
+            jobs=jobs, on_env=on_env,
         )
         failed |= evaluate_store(options) != 0
     if failed:

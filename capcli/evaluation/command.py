@@ -19,9 +19,11 @@ import numpy as np
 import torch
 
 from capcli import registry, stopping, study
-from capcli.console import fmt, print_table, progress_bar, stderr_console
+from capcli.console import stderr_console
 from capcli.errors import UserError
 from capcli.evaluation.options import SCENES, EvalOptions, Outcome
+from capcli.evaluation.table import Bar as _Bar
+from capcli.evaluation.table import print_outcomes as _print_table
 from capcli.store.identity import config_digest
 
 
@@ -34,13 +36,17 @@ def env_seed(split_seed: int, split: str, size: int) -> int:
 def _check(options: EvalOptions) -> list[int]:
     if options.split not in study.SPLITS:
         raise UserError(f"unknown split {options.split!r}; expected one of {', '.join(study.SPLITS)}")
-    if (options.env is not None and registry.find_env(options.env) is None) or (
-            options.arch is not None and registry.find_arch(options.arch) is None):
+    if any(name is not None and find(name) is None for name, find in (
+            (options.env, registry.find_env), (options.arch, registry.find_arch), (options.on_env, registry.find_env))):
         _register_store_plugins(options)  # a file plugin's arch or env, found where its runs recorded it
     if options.env is not None and registry.find_env(options.env) is None:
         raise UserError(f"unknown env {options.env!r}; expected one of {', '.join(registry.envs())}")
     if options.arch is not None and registry.find_arch(options.arch) is None:
         raise UserError(f"unknown architecture {options.arch!r}; expected one of {', '.join(registry.archs())}")
+    if options.on_env is not None and registry.find_env(options.on_env) is None:
+        raise UserError(f"unknown --on-env {options.on_env!r}; expected one of {', '.join(registry.envs())}")
+    if options.on_env is not None and options.comm_radius is not None:
+        raise UserError("--on-env and --comm-radius each write an episode file of their own; give one of them")
     if options.scene not in SCENES:
         raise UserError(f"unknown --scene {options.scene!r}; expected one of {', '.join(SCENES)}")
     if options.steps not in SCENES:
@@ -134,8 +140,14 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
     cfg = run.config()
     env_cfg = cfg["env"]
     ckpt, digest, identity = _checked_checkpoint(run, cfg, device)
-    actor = actor_from_checkpoint(ckpt, device)
-    world = world_geometry(run.env)
+    actor: Any = actor_from_checkpoint(ckpt, device)  # (FilledActor on another env: its forward only)
+    target = options.on_env or run.env  # the env it is evaluated on (evaluation.other_env)
+    if options.on_env is not None:
+        from capcli.evaluation.other_env import FilledActor, check_compatible
+
+        fill = check_compatible([run.env], target)[run.env]
+        actor = FilledActor(actor, fill)
+    world = world_geometry(target)
     n_episodes = len(sizes) * options.teams * options.episodes
     metadata = {  # capcli/store/identity.py lists these keys for the readers
         "experiment": run.experiment, "env": run.env, "arch": run.arch, "seed": str(run.seed),
@@ -146,8 +158,14 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
         "stochastic": options.stochastic, "per_step": options.steps, "config": cfg, "world": world,
         "env_seeds": {str(s): env_seed(options.split_seed, options.split, s) for s in sizes},
         "teams": {str(s): {"capabilities": t.capabilities.tolist(), "ids": t.ids.tolist()} for s, t in teams.items()},
-        "new_robots": registry.get_env(run.env).new_robots_text,
+        "new_robots": registry.get_env(target).new_robots_text,
     }
+    variant = env_cfg.get("variant", "paper")
+    if options.on_env is not None:  # the run's reward rule where the target knows it, else the target's default
+        known = registry.get_env(target).variants
+        variant = variant if variant in known else known[0]
+        metadata.update(evaluated_env=target, eval_overrides={"env": target, "env.variant": variant},
+                        eval_fill=fill.note)
     comm_radius = env_cfg.get("comm_radius")
     if options.radius != "as-trained":
         comm_radius = options.radius
@@ -158,14 +176,14 @@ def evaluate_run(run: Any, options: EvalOptions, sizes: list[int], teams: dict[i
         for size in sizes:
             team = teams[size].repeat_interleave(options.episodes).to(device)
             seed = env_seed(options.split_seed, options.split, size)
-            env = make_env(run.env, team.num_envs, size, variant=env_cfg.get("variant", "paper"), seed=seed,
+            env = make_env(target, team.num_envs, size, variant=variant, seed=seed,
                            device=device, comm_radius=comm_radius, safety=env_cfg.get("safety", True),
                            eval_penalty=True)
             generator = None
             if options.stochastic:
                 generator = torch.Generator(device=device).manual_seed(seed ^ (run.seed * 0x9E3779B1))
             result = rollout(env, actor, team, greedy=not options.stochastic, generator=generator)
-            summaries = summarise(run.env, result, team.to("cpu"), env.max_steps, options.split, options.episodes)
+            summaries = summarise(target, result, team.to("cpu"), env.max_steps, options.split, options.episodes)
             index = torch.arange(team.num_envs) % options.episodes
             chosen = {"first": index == 0, "all": index >= 0, "none": index < 0}
             scenes, kept = chosen[options.scene].tolist(), chosen[options.steps].tolist()
@@ -207,6 +225,14 @@ def _stale(run: Any, name: str) -> str | None:
     from capcli.report.load import read_episode_file
     from capcli.store.episodes import EpisodeFileError
 
+    if "@env=" in name:  # evaluated on another env: a file the report keeps apart; its identity is the run's
+        from capcli.store.episodes import read_metadata
+        from capcli.store.identity import episode_file_problem
+
+        try:
+            return episode_file_problem(run.path, read_metadata(run.eval_path(name)))
+        except EpisodeFileError:
+            return None
     try:
         _, facts = read_episode_file(run, name)
     except EpisodeFileError:
@@ -237,6 +263,12 @@ def _skip_reason(run: Any, options: EvalOptions) -> str | None:
         return f"split {options.split} does not apply to env {run.env} (its spec's splits: {', '.join(env.splits)})"
     if not study.applies(run.env, options.split, run.arch):
         return f"{run.arch} is an ID architecture and cannot act for robots outside the training pool"
+    if options.on_env is not None:
+        target = registry.get_env(options.on_env)
+        if run.env == options.on_env:
+            return f"it was trained on {run.env}; --on-env evaluates a run on another env"
+        if options.split not in target.splits:
+            return f"split {options.split} does not apply to env {options.on_env}"
     return None
 
 
@@ -297,10 +329,14 @@ def evaluate_store(options: EvalOptions) -> int:
     ):
         raise UserError(f"no finished runs in {options.store} {filters}".rstrip() + "; finish them with `capcli train`")
 
-    _check_buildable(sizes, sorted({run.env for run in todo}))
+    _check_buildable(sizes, sorted({options.on_env or run.env for run in todo}))
     # the same teams for every run of an env: sampled once, here, and handed to each run (and worker)
-    teams_by_env = {env: sample_teams(env, options.split, sizes, options.teams, options.split_seed)
+    teams_by_env = {env: sample_teams(options.on_env or env, options.split, sizes, options.teams, options.split_seed)
                     for env in sorted({run.env for run in todo})}
+    if options.on_env is not None and todo:  # one message naming both layouts, before any run starts
+        from capcli.evaluation.other_env import check_compatible
+
+        check_compatible(sorted({run.env for run in todo}), options.on_env)
     with _Bar(console, total=len(todo) * len(sizes)) as bar:
         if options.jobs > 1 and len(todo) > 1:
             from capcli.evaluation.parallel import evaluate_in_workers
@@ -357,47 +393,3 @@ def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: di
     except RunLockedError as err:
         say(f"skip {run.name}: {err}")
         return Outcome(run.name, "skipped", note=str(err))
-
-
-class _Bar:
-    """rich progress over runs x sizes on a terminal; one plain line per step elsewhere."""
-
-    def __init__(self, console: Any, total: int) -> None:
-        self.console, self.total, self.done = console, total, 0
-        self.progress: Any = None
-
-    def __enter__(self) -> _Bar:
-        if self.console.is_terminal and self.total:
-            self.progress = progress_bar(self.console, "[bold]evaluate", "{task.description}")
-            self.progress.start()
-            self.task = self.progress.add_task("", total=self.total)
-        return self
-
-    def advance(self, text: str) -> None:
-        self.done += 1
-        if self.progress is not None:
-            self.progress.update(self.task, advance=1, description=text)
-        else:
-            self.console.print(f"[evaluate] {self.done}/{self.total} {text}", highlight=False, markup=False)
-
-    def __exit__(self, *exc: object) -> None:
-        if self.progress is not None:
-            self.progress.stop()
-
-
-def _print_table(split: str, outcomes: list[Outcome], store: Path) -> None:
-    """The closing table; the files' common path is said once in the title, so no cell holds a long path
-    that rich would have to break in the middle of a name."""
-    rows = [
-        (
-            o.run,
-            split,
-            o.status if not o.note else f"{o.status}: {o.note}",
-            str(o.episodes or "-"),
-            fmt(o.mean_return),
-        )
-        for o in sorted(outcomes, key=lambda o: o.run)
-    ]
-    print_table(f"capcli evaluate --split {split}: {len(outcomes)} run(s), episode files in "
-                f"{Path(store) / '<run>' / 'eval' / f'{split}.mcap'}",
-                ("run", "split", "status", "episodes", "mean return"), rows)

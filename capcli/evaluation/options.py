@@ -43,6 +43,10 @@ class EvalOptions:
     ``eval/<split>@comm_radius=R.mcap`` beside the split's own file: a policy trained on one graph, tested on
     another. None: the radius each run was trained with."""
 
+    on_env: str | None = None
+    """Evaluate on this env instead of each run's own (``evaluation.other_env``: when the layouts are compatible),
+    into ``eval/<split>@env=ENV.mcap`` beside the split's own file. None: the env each run was trained on."""
+
     @property
     def radius(self) -> float | None | str:
         """``comm_radius`` parsed: a float, None (all pairs) or "as-trained"."""
@@ -55,6 +59,8 @@ class EvalOptions:
         """The episode file's stem: the split, with the radius when one is asked (``store.runs.eval_name``)."""
         from capcli.store.runs import eval_name
 
+        if self.on_env is not None:  # (evaluation.other_env)
+            return f"{self.split}@env={self.on_env}"
         return eval_name(self.split, self.radius)
 
 

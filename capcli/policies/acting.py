@@ -19,8 +19,20 @@ def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = Non
 
 
 def load_actor(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> tuple[Actor, dict]:
-    """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta."""
-    ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
+    """The trained actor of a checkpoint (eval mode, on ``device``) and the checkpoint's meta; ``UserError`` naming the
+    file when it is not a capcli checkpoint (its ``.sha256`` sidecar, a truncated file, another program's)."""
+    from capcli.errors import UserError
+
+    try:
+        ckpt = torch.load(checkpoint_path, map_location=device, weights_only=True)
+    except Exception as err:  # torch's unpickler raises whatever the bytes lead it to (IndexError for a text file)
+        hint = (f"; give the checkpoint itself ({Path(checkpoint_path).with_suffix('')}), not its checksum file"
+                if str(checkpoint_path).endswith(".sha256") else "")
+        detail = (str(err).strip().splitlines() or [""])[0][:160]  # torch's own can run to a page
+        raise UserError(f"{checkpoint_path} is not a capcli checkpoint ({type(err).__name__}: {detail}){hint}"
+                        ) from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("meta"), dict) or "actor" not in ckpt:
+        raise UserError(f"{checkpoint_path} is not a capcli checkpoint (no actor and meta in it)")
     return actor_from_checkpoint(ckpt, device), ckpt["meta"]
 
 

@@ -47,9 +47,18 @@ def world_for(env: str, world: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def robot_colour(env: str, load: Sequence[float]) -> tuple[float, float, float]:
-    if scene_of(env).load_colours and len(load) >= 2 and max(load) > 0:
-        return LOAD_COLOURS[int(load[1] > load[0])]
+    """What a robot carries (the first two shown values: HMT's lumber and concrete) as its colour; a subclass's
+    further shown state (a battery's charge) does not colour it."""
+    carried = list(load[:2])
+    if scene_of(env).load_colours and len(carried) == 2 and max(carried) > 0:
+        return LOAD_COLOURS[int(carried[1] > carried[0])]
     return ROBOT_COLOUR
+
+
+def extra_state(env: str, load: Sequence[float]) -> list[float]:
+    """The shown per-robot state beyond what the robot's colour says (HMT's carried materials): an env's own
+    declared state (a battery's charge), which the robot's label shows."""
+    return [float(v) for v in load[2 if scene_of(env).load_colours else 0:]]
 
 
 class SceneFrames:
@@ -112,6 +121,8 @@ class SceneFrames:
             _place(self.spheres[i].pose, xy, ROBOT_RADIUS)
             _place(self.texts[i].pose, xy, 3 * ROBOT_RADIUS)
             _colour(self.spheres[i].color, robot_colour(self.env, loads[i] if loads else ()), 1.0)
+            if extra := extra_state(self.env, loads[i] if loads else ()):  # a declared state's value, by the id
+                self.texts[i].text = f"{i} ({', '.join(f'{v:.2f}' for v in extra)})"
             if self.discs:
                 _place(self.discs[i].pose, xy, 0.002)
         return self.update.SerializeToString()

@@ -64,7 +64,7 @@ HMT_BATTERY = replace(
     new_robots="capcli_plugin_example.battery:new_robots",
     new_robots_text="lumber ~ U(0, 1), concrete = 1 - lumber, battery in [0.35, 1)",
     paper_total_steps=None,
-    # Replay colours a robot by its first two shown columns only once capcli's scene code ignores the charge
-    # column beside them (the charge is recorded in the /state topic's loads either way).
-    scene=Scene(load_colours=False, label_names=("L", "C", "B")),
+    # A robot is coloured by what it carries (the first two shown columns, HMT's); the charge beside them is
+    # shown by its id in Foxglove's scene (capcli.store.episodes.scene.extra_state).
+    scene=Scene(load_colours=True, label_names=("L", "C", "B")),
 )
