@@ -16,6 +16,7 @@ from pathlib import Path
 
 from capcli.errors import UserError
 from capcli.store.atomic import atomic_open, atomic_write_text
+from capcli.store.folder_names import is_setting_name
 
 SUFFIX = ".sha256"
 
@@ -94,11 +95,10 @@ def predates_checksums(path: str | Path) -> bool:
 def upgrade_hint(path: str | Path) -> str:
     """The one message for a checkpoint from before checksums: what it is and the command that upgrades it."""
     path = Path(path)
+    run = path.parent.parent  # STORE/<experiment>/<env>/<arch>/[<setting>/]seed_<k>/checkpoints/<name>
     try:
-        from capcli.store.runs import RunDir
-
-        root = str(RunDir(path.parent.parent).root)
-    except (IndexError, ValueError):
+        root = str(run.parents[3 + is_setting_name(run.parent.name)])
+    except IndexError:
         root = "STORE"
     return (f"checkpoint {path} was written by a capcli from before checkpoints carried checksums (no "
             f"{sidecar(path).name} beside it, no run identity in it); upgrade the store once with "
