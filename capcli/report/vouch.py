@@ -42,7 +42,7 @@ def refuse_unvouched(data: StoreData, allow_unfinished: bool = False, allow_part
             + _train_command(by_name[next(iter(data.bad_configs))], data.store, force=True)
             + "), or remove its folder to report without it (rm -r FOLDER)."
         )
-    outdated = [(run, old) for run in data.runs if data.status.get(run.name) in ("corrupt", "interrupted")
+    outdated = [(run, old) for run in data.runs if data.status.get(run.name) in ("corrupt", "interrupted", "failed")
                 and (old := run.outdated_checkpoint())]
     if outdated:  # not damaged: written before checksums, and one command signs them
         raise UserError(

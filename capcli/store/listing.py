@@ -37,7 +37,7 @@ def print_runs(store: Path, as_json: bool = False) -> None:
         note = record.get("error", "") if status in ("failed", "corrupt") else ""
         if status == "corrupt" and not note:
             note = run.checkpoint_problem()
-        if status in ("corrupt", "interrupted") and (old := run.outdated_checkpoint()):
+        if status in ("corrupt", "interrupted", "failed") and (old := run.outdated_checkpoint()):
             status, note = "outdated", upgrade_hint(old)  # written before checksums: upgraded, not retrained
         steps = record.get("steps")
         if not isinstance(steps, int) or isinstance(steps, bool):

@@ -145,3 +145,20 @@ def test_a_deleted_checksum_of_todays_checkpoint_stays_refused(store, gone):
     assert result.exit_code == 2 and "has no checksum file" in " ".join(result.output.split()), result.output
     assert not (run.checkpoints_dir / gone).exists()
     no_traceback(result)
+
+
+def test_an_interrupted_old_run_resumes_once_upgraded(tmp_path):
+    root, run = _old_store(tmp_path)
+    record = json.loads(run.run_json_path.read_text())
+    run.run_json_path.write_text(json.dumps({**record, "status": "interrupted"}))
+    run.final_checkpoint.unlink()
+    upgrade = f"capcli store upgrade --store {root}"
+    assert _listing(root)["status"] == "outdated"
+    refused = _train(root)
+    assert refused.exit_code == 1 and upgrade.replace(" ", "") in flat_text(refused.output), refused.output
+    listed = _listing(root)  # the refused resume recorded the run failed: still one fix, the upgrade
+    assert listed["status"] == "outdated" and upgrade in listed["note"], listed
+    assert cli("store", "upgrade", "--store", str(root)).exit_code == 0
+    resumed = _train(root)
+    assert resumed.exit_code == 0 and run.final_checkpoint.is_file(), resumed.output
+    assert _listing(root)["status"] == "done"
