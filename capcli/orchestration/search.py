@@ -19,7 +19,7 @@ killed search's trials stay RUNNING forever) and numbers its jobs from 0 again i
 - after every batch, ``search/<study>.json`` holds the trials for ``capcli report`` (no Optuna needed to read);
 - a study file written by an older Optuna (2.10's schema) is upgraded in place on first use
   (``RDBStorage.upgrade()``, its trials kept), once, with one message and a copy of the old file beside it;
-  ``optuna-dashboard STORE/<experiment>/search/optuna.db`` shows the study.
+  ``optuna-dashboard sqlite:///STORE/<experiment>/search/optuna.db`` shows the study.
 """
 
 from __future__ import annotations
