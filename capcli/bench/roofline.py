@@ -19,6 +19,8 @@ from typing import NamedTuple
 
 import torch
 
+from capcli.ppo.parts import has_bf16_instructions  # noqa: F401 (the roofline's name for it)
+
 
 class Peaks(NamedTuple):
     fp32_gflops: float
@@ -52,10 +54,3 @@ def measure_peaks(n: int = 2048, repeats: int = 3) -> Peaks:
     """The core's FP32 and BF16 matmul peaks on the current thread count."""
     return Peaks(matmul_gflops(torch.float32, n, repeats), matmul_gflops(torch.bfloat16, n, repeats),
                  torch.get_num_threads())
-
-
-def has_bf16_instructions() -> bool:
-    """Whether the CPU has native BF16 arithmetic (AVX512_BF16 or AMX); without, bf16 is emulated and slower."""
-    probe = getattr(torch.backends.cpu, "get_cpu_capability", None)
-    capability = probe() if probe is not None else ""
-    return "AMX" in capability or bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())

@@ -50,10 +50,15 @@ def autocast(precision: str, device: torch.device) -> AbstractContextManager[obj
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
+def has_bf16_instructions() -> bool:
+    """Whether the CPU has native BF16 arithmetic (AVX512_BF16 or AMX); without, bf16 is emulated and slower."""
+    probe = getattr(torch.backends.cpu, "get_cpu_capability", None)
+    capability = probe() if probe is not None else ""
+    return "AMX" in capability or bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
 def warn_slow_bf16(algo: AlgoConfig, device: torch.device) -> None:
     """bf16 without the CPU's BF16 instructions is emulated: it trains, slower than fp32. Say so once."""
-    from capcli.bench.roofline import has_bf16_instructions
-
     if algo.precision == "bf16" and device.type == "cpu" and not has_bf16_instructions():
         warnings.warn("algo.precision=bf16 on a CPU without BF16 instructions (AVX512_BF16 or AMX): torch emulates "
                       "it, and training will be slower than fp32", RuntimeWarning, stacklevel=2)
