@@ -176,17 +176,7 @@ def read_summaries(path: str | Path) -> list[dict[str, Any]]:
     """The ``/episode`` messages of one file, in episode order."""
     with _Reader(path) as reader:
         messages = reader.all_messages(EPISODE_TOPIC)
-    out = []
-    for k, data in enumerate(messages):
-        try:
-            summary = json.loads(data)
-        except ValueError as err:
-            raise UserError(f"{path}: /episode message {k} is not JSON ({err}); the file was not written by "
-                            "capcli as it is: re-run the evaluation with --force") from None
-        if not isinstance(summary, dict):
-            raise UserError(f"{path}: /episode message {k} is not a JSON object; re-run the evaluation with --force")
-        out.append(summary)
-    return out
+    return _objects(messages, Path(path))
 
 
 def read_episode_table(path: str | Path) -> pa.Table:
