@@ -387,7 +387,7 @@ def _evaluate_locked(run: Any, options: EvalOptions, sizes: list[int], teams: di
         run.check_no_links()  # again, now that it is about to be written
         with run.eval_lock(options.file_split):
             path = run.eval_path(options.file_split)
-            if path.exists() and not options.force and not _stale(run, path):  # written while we waited
+            if path.exists() and not options.force and not _stale(run, options.file_split):  # written while we waited
                 return _kept(run.name, path, say)
             return evaluate_run(run, options, sizes, teams, on_size)
     except RunLockedError as err:
