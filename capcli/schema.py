@@ -102,7 +102,8 @@ class ArchConfig:
     hidden: int = 64
     """Width of every hidden layer."""
     aggregation: str = "paper"
-    """GNN message aggregation: 'paper' (phi per node, self term, outer ReLU) or 'reference' (the authors' code)."""
+    """GNN message aggregation: 'paper' (phi per node, self term, outer ReLU), 'reference' (the authors' code), or
+    'mean' (the paper's layer with the neighbours' sum divided by their count: the same scale at any team size)."""
 
     def __post_init__(self) -> None:
         check_name("arch.name", self.name)
@@ -111,9 +112,9 @@ class ArchConfig:
             raise ValueError(f"arch.name={self.name} takes the settings of {wanted.__qualname__}; choose it with "
                              f"arch={self.name} rather than by setting arch.name")
         _check(self.hidden >= 1, "arch.hidden", ">= 1", self.hidden)
-        if self.aggregation not in ("paper", "reference"):
-            raise ValueError(f"unknown GNN aggregation {self.aggregation!r}: arch.aggregation must be 'paper' or "
-                             "'reference'")
+        if self.aggregation not in ("paper", "reference", "mean"):
+            raise ValueError(f"unknown GNN aggregation {self.aggregation!r}: arch.aggregation must be 'paper', "
+                             "'reference' or 'mean'")
 
 
 @dataclass

@@ -8,6 +8,10 @@
 first (no self term), then a bias-free phi, with no outer ReLU:
     h_i = phi0(sum_{j in N(i)} e_j)                  phi0 = Linear-ReLU-Linear, no biases
 
+``aggregation="mean"`` is the paper's layer with the neighbours' sum divided by their number, so what the
+outer ReLU sees keeps its training scale on teams larger than the training teams (docs/results/converged,
+"Why the GNNs collapse"): h_i = ReLU(mean_{j in N(i)} phi(e_j) + phi(e_i)).
+
 The sum over neighbours is one batched matmul with (adjacency + I), so the actor works for
 any team size and is permutation equivariant. ``extra_in_encoder`` decides whether the id or
 capability is communicated (enters the encoder, CA+CC and ID) or only reaches the head (CA).
@@ -24,7 +28,7 @@ from capcli.envs.api import NUM_ACTIONS, Team
 from capcli.policies.features import Extra, actor_inputs, extra_dim
 from capcli.policies.mlp import layer
 
-AGGREGATIONS = ("paper", "reference")
+AGGREGATIONS = ("paper", "reference", "mean")
 
 
 class GNNActor(nn.Module):
@@ -40,7 +44,7 @@ class GNNActor(nn.Module):
         self.extra, self.obs_dim, self.cap_dim, self.extra_in_encoder = extra, obs_dim, cap_dim, extra_in_encoder
         e_dim = extra_dim(extra, cap_dim)
         self.encoder = nn.Sequential(layer(obs_dim + (e_dim if extra_in_encoder else 0), hidden), nn.ReLU())
-        bias = aggregation == "paper"
+        bias = aggregation != "reference"
         self.phi = nn.Sequential(layer(hidden, hidden, bias=bias), nn.ReLU(), layer(hidden, hidden, bias=bias))
         head_in = 2 * hidden + (0 if extra_in_encoder else e_dim)
         self.head = nn.Sequential(layer(head_in, hidden), nn.ReLU(), layer(hidden, NUM_ACTIONS, std=0.01))
@@ -54,8 +58,9 @@ class GNNActor(nn.Module):
         # The slice is a strided view: the matmul reads it in place, no copy.
         e = self.encoder(x if self.extra_in_encoder else x[..., : self.obs_dim])
         weights = adjacency.to(e.dtype)
-        if self.message_degree is not None:
-            weights = weights * (self.message_degree / weights.sum(-1, keepdim=True).clamp(min=1.0))
+        if self.aggregation == "mean" or self.message_degree is not None:
+            degree = 1.0 if self.message_degree is None else self.message_degree
+            weights = weights * (degree / weights.sum(-1, keepdim=True).clamp(min=1.0))
         if self.aggregation == "reference":
             h = self.phi(torch.bmm(weights, e))
         else:
