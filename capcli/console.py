@@ -43,6 +43,12 @@ def print_table(title: str, columns: Sequence[str], rows: Sequence[Sequence[str]
     return console
 
 
+def duration(seconds: float) -> str:
+    """``1m05s``, ``2h03m``: how progress lines spell an elapsed time or an ETA."""
+    seconds = max(0, int(seconds))
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
 def progress_bar(console: Console, label: str, *middle: ProgressColumn | str, bar_width: int | None = None) -> Progress:
     """The bar every command draws: ``label``, bar, done/total, ``middle`` columns, elapsed time."""
     columns = [TextColumn(label), BarColumn(bar_width=bar_width), MofNCompleteColumn(),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import typer
@@ -156,3 +157,16 @@ def test_report_says_what_it_does(trained, tmp_path):
     result = cli("report", "--store", str(trained), "--out", str(tmp_path / "r"))
     assert f"report: smoke of {trained}: loading runs and episodes; tables" in result.output, result.output
     assert "Traceback" not in result.output
+
+
+def test_evaluate_says_an_eta_until_its_last_step(trained, tmp_path):
+    import shutil
+
+    store = shutil.copytree(trained, tmp_path / "store")
+    result = cli("evaluate", "--store", str(store), "--split", "new-teams", "--teams", "2", "--episodes", "1",
+                 "--steps", "none")
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.output.splitlines() if line.startswith("[evaluate] ") and "/3 " in line]
+    assert [line.split()[1] for line in lines] == ["1/3", "2/3", "3/3"], result.output
+    assert all(re.search(r", ETA \d+m\d\ds$", line) for line in lines[:2]), lines
+    assert "ETA" not in lines[2]

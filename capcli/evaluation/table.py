@@ -3,23 +3,29 @@ of each run's outcome."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
-from capcli.console import fmt, print_table, progress_bar
+from rich.progress import TimeRemainingColumn
+
+from capcli.console import duration, fmt, print_table, progress_bar
 from capcli.evaluation.options import Outcome
 
 
 class Bar:
-    """rich progress over runs x sizes on a terminal; one plain line per step elsewhere."""
+    """rich progress over runs x sizes on a terminal; one plain line per step elsewhere. Both say an ETA: the
+    mean time of the steps done so far times the steps left."""
 
     def __init__(self, console: Any, total: int) -> None:
         self.console, self.total, self.done = console, total, 0
         self.progress: Any = None
+        self.start = time.perf_counter()
 
     def __enter__(self) -> Bar:
         if self.console.is_terminal and self.total:
-            self.progress = progress_bar(self.console, "[bold]evaluate", "{task.description}")
+            self.progress = progress_bar(self.console, "[bold]evaluate", "{task.description}", "ETA",
+                                         TimeRemainingColumn())
             self.progress.start()
             self.task = self.progress.add_task("", total=self.total)
         return self
@@ -29,7 +35,9 @@ class Bar:
         if self.progress is not None:
             self.progress.update(self.task, advance=1, description=text)
         else:
-            self.console.print(f"[evaluate] {self.done}/{self.total} {text}", highlight=False, markup=False)
+            left = (time.perf_counter() - self.start) / self.done * (self.total - self.done)
+            eta = f", ETA {duration(left)}" if self.done < self.total else ""
+            self.console.print(f"[evaluate] {self.done}/{self.total} {text}{eta}", highlight=False, markup=False)
 
     def __exit__(self, *exc: object) -> None:
         if self.progress is not None:

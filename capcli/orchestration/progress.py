@@ -7,7 +7,7 @@ from typing import Any
 
 from rich.progress import Progress, TimeRemainingColumn
 
-from capcli.console import fmt, print_table, progress_bar, stderr_console
+from capcli.console import duration, fmt, print_table, progress_bar, stderr_console
 
 LINE_EVERY_S = 10.0
 """Seconds between plain progress lines when not on a terminal."""
@@ -15,11 +15,6 @@ LINE_EVERY_S = 10.0
 _FINISHED_WALLS: list[float] = []
 """Wall seconds of the runs this process has trained in this sweep: the in-process launcher trains a sweep's runs
 one after another, so the runs still to come take about as long each."""
-
-
-def _duration(seconds: float) -> str:
-    seconds = max(0, int(seconds))
-    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
 class TrainProgress:
@@ -56,7 +51,7 @@ class TrainProgress:
             return ""
         this_total = time.monotonic() - self._started + left / sps
         each = sum(_FINISHED_WALLS) / len(_FINISHED_WALLS) if _FINISHED_WALLS else this_total
-        return f"sweep ETA {_duration(left / sps + self.remaining_runs * each)}"
+        return f"sweep ETA {duration(left / sps + self.remaining_runs * each)}"
 
     def update(self, stats: dict[str, Any]) -> None:
         ret_text = fmt(stats.get("ep_return_mean"))
@@ -70,7 +65,7 @@ class TrainProgress:
         if now - self._last_line >= LINE_EVERY_S or stats["steps"] >= stats["total_steps"]:
             self._last_line = now
             sps, left = float(stats.get("sps") or 0), stats["total_steps"] - stats["steps"]
-            eta = f", ETA {_duration(left / sps)}" if sps > 0 and left > 0 else ""
+            eta = f", ETA {duration(left / sps)}" if sps > 0 and left > 0 else ""
             sweep = f", {text}" if left > 0 and (text := self.sweep_eta(stats)) else ""
             self.console.print(
                 f"[train] {self.name}: {stats['steps']:,}/{stats['total_steps']:,} steps, "
