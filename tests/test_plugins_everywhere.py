@@ -124,6 +124,8 @@ def test_a_report_of_plugin_runs_only_lists_no_paper_claim(trained):
     report = (store / "solo/report/REPORT.md").read_text()
     assert "no run of them" in report
     assert not any(f"| C{k} |" in report or f"## C{k}:" in report or f"### C{k}:" in report for k in range(1, 8))
+    # nor does it miss the paper's envs and archs, which it never meant to have
+    assert "no runs of hmt" not in report and "no runs of hsn_file/id_mlp" not in report, report
 
 
 def test_bench_train_takes_a_config_dir(trained):

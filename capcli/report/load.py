@@ -124,14 +124,20 @@ def _not_its_folder(run: RunDir, data: StoreData) -> bool:
 
 
 def _missing_runs(runs: list[RunDir]) -> list[str]:
-    """Runs absent from the env x arch x seed grid spanned by the runs that exist."""
+    """Runs absent from the env x arch x seed grid spanned by the runs that exist. The paper's envs and archs join
+    the grid only where the store holds the paper's study (a paper arch on a paper env): a store of plugin runs
+    misses nothing it never meant to have."""
+    from capcli.report.paper_claims import PAPER_ARCHS, PAPER_ENVS
+
     have = {(r.env, r.arch, r.seed) for r in runs}
-    archs = sorted({r.arch for r in runs} | set(ARCH_ORDER), key=arch_sort_key)
+    study = {r.env for r in runs if r.env in PAPER_ENVS and r.arch in PAPER_ARCHS}
+    archs = sorted({r.arch for r in runs}, key=arch_sort_key)
     seeds = sorted({r.seed for r in runs})
     envs = {r.env for r in runs}
-    out = [f"no runs of {env} at all" for env in ENVS if env not in envs]
+    out = [f"no runs of {env} at all" for env in ENVS if env not in envs] if study else []
     for env in sorted(envs):
-        for arch in archs:
+        grid = archs if env not in study else sorted(set(archs) | set(ARCH_ORDER), key=arch_sort_key)
+        for arch in grid:
             absent = [s for s in seeds if (env, arch, s) not in have]
             if len(absent) == len(seeds):
                 out.append(f"no runs of {env}/{arch}")
