@@ -61,7 +61,7 @@ def test_reference_algo_options_train_and_change_the_targets(tmp_path):
 
 @pytest.mark.parametrize("overrides, message", [
     (["env=hsn", "env.variant=per_unit"], "env.variant must be one of \\['paper', 'reference'\\] for env hsn"),
-    (["arch.aggregation=mean"], "arch.aggregation must be 'paper' or 'reference'"),
+    (["arch.aggregation=max"], "arch.aggregation must be 'paper', 'reference' or 'mean'"),
 ])
 def test_unknown_variant_or_aggregation_fails_at_composition(overrides, message):
     from capcli.errors import UserError

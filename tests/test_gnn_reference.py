@@ -29,5 +29,5 @@ def test_paper_aggregation_differs_and_bad_name_is_rejected():
     torch.manual_seed(0)
     paper = make_actor("ca_cc_gnn", 3, 1, hidden=8)
     assert paper.phi[0].bias is not None
-    with pytest.raises(ValueError, match="unknown GNN aggregation 'mean'"):
-        make_actor("ca_gnn", 3, 1, aggregation="mean")
+    with pytest.raises(ValueError, match="unknown GNN aggregation 'max'"):
+        make_actor("ca_gnn", 3, 1, aggregation="max")

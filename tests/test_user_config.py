@@ -90,9 +90,12 @@ def test_train_help_lists_groups_keys_and_flags() -> None:
     result = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "140"})
     assert result.exit_code == 0
     text = result.output
-    assert re.search(r"arch: ca_cc_gnn, ca_gnn, ca_mlp, id_gnn, id_mlp", text)
+    # installed plugins (the example package, in CI) are listed among capcli's own options
+    lines = {group: re.search(rf"{group}: ([\w, ]+)", text) for group in ("arch", "env")}
+    listed = {group: {name.strip() for name in m[1].split(",")} for group, m in lines.items() if m}
+    assert {"ca_cc_gnn", "ca_gnn", "ca_mlp", "id_gnn", "id_mlp"} <= listed["arch"], text
+    assert {"hmt", "hsn"} <= listed["env"], text
     assert "experiment: converged_hmt, converged_hsn, default, hour_hmt, hour_hsn, paper, quick" in text
-    assert "env: hmt, hsn" in text
     assert "algo.total_steps=2000000" in text and "seed=0" in text and "--config-dir" in text and "--store" in text
     assert "<bool>" not in text and re.search(r"--force\s+Retrain", text)
     assert "<bool>" not in runner.invoke(app, ["evaluate", "--help"], env={"COLUMNS": "140"}).output
