@@ -67,11 +67,19 @@ def test_sizes_with_several_splits_is_refused(trained):
     assert result.exit_code == 2 and "--sizes applies to one split" in result.output
 
 
-def test_sigterm_stops_every_worker_and_leaves_no_partial_file(trained, tmp_path):
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("sigint", ["default", "ignored"])
+def test_sigterm_stops_every_worker_and_leaves_no_partial_file(trained, tmp_path, sigint):
+    """``ignored``: capcli started in a script's background (`&`, nohup) inherits SIGINT ignored, as its workers
+    would; they must still stop when the parent hands the SIGTERM on."""
     root = copy(trained, tmp_path)
     proc = subprocess.Popen([sys.executable, "-m", "capcli", "evaluate", "--store", str(root), "--split", "new-teams",
                              "--teams", "60", "--episodes", "10", "--scene", "all", "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ignore_sigint if sigint == "ignored" else None)
     runs = find_runs(root)
     deadline = time.monotonic() + 240
     while not all(any(run.eval_dir.glob(".new-teams.mcap.*.tmp")) for run in runs):

@@ -36,6 +36,10 @@ def _worker(evaluate_one: EvaluateOne, run_path: str, options: EvalOptions, size
     from capcli.errors import UserError
     from capcli.store.runs import RunDir
 
+    # The parent stops a worker with SIGINT (``_interrupt_workers``). A capcli started in the background of a
+    # script (`capcli evaluate ... &`, nohup) inherits SIGINT ignored, and so would every worker: they would
+    # finish their files after the stop. KeyboardInterrupt again, whatever was inherited.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     torch.set_num_threads(max(1, options.threads))
     console = stderr_console()
     means: list[tuple[int, float]] = []
