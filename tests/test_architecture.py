@@ -43,7 +43,8 @@ LAYERS: dict[str, int] = {
     "capcli": 1, "names": 1, "study": 1, "specs": 1, "registry": 1, "plugins": 1, "schema": 1, "errors": 1,
     "console": 1, "provenance": 1, "stopping": 1, "_build": 1,
     "envs": 2, "policies": 3, "store": 4, "ppo": 5, "evaluation": 6, "replay": 6, "report": 6, "launchers": 7,
-    "orchestration": 8, "interop": 9, "cli": 10, "cli_bench": 10, "cli_parts": 10, "cli_report": 10, "bench": 10, "__main__": 10,
+    "orchestration": 8, "interop": 9, "cli": 10, "cli_bench": 10, "cli_parts": 10, "cli_report": 10, "bench": 10,
+    "__main__": 10,
 }
 """Each room's layer in docs/architecture.md's "The walls": a module imports only rooms of its layer or below."""
 EXCEPTIONS = {("capcli.store.episodes.scene", "capcli.envs.world")}
