@@ -5,30 +5,15 @@ import dataclasses
 
 import pytest
 import torch
+from test_ppo import load, same_state, tiny  # tests/ is on the path, as for tests/faults' faults_common
 
 from capcli.orchestration.config import compose
-from capcli.orchestration.schema import TrainConfig
 from capcli.ppo import train
 from capcli.ppo.parts import autocast, build_parts
 from capcli.store.identity import config_digest
 from capcli.store.runs import RunDir
 
 torch.set_num_threads(1)
-
-
-def tiny(arch: str = "ca_cc_gnn", **algo: object) -> TrainConfig:
-    """A few updates of a small HSN run (as tests/test_ppo.py's ``tiny``)."""
-    base = {**dict(total_steps=6 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=2, update_epochs=2,
-                   checkpoint_every=2 * 8 * 16), **algo}
-    return compose(["env=hsn", f"arch={arch}", "seed=3", *(f"algo.{k}={v}" for k, v in base.items())])
-
-
-def load(path) -> dict:
-    return torch.load(path, weights_only=True)
-
-
-def same_state(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 @pytest.mark.parametrize("arch", ["ca_mlp", "ca_cc_gnn"])
