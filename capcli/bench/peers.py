@@ -167,7 +167,7 @@ def race(systems: Sequence[str] = SYSTEMS, seconds: float = 120.0, max_steps: in
             if got.get(k) is None:
                 got.pop(k, None)
         row = PeerRow(**{k: v for k, v in got.items() if k in PeerRow.__dataclass_fields__})
-        row.budget_s = round(budget, 1)
+        row.budget_s = budget  # the budget it trained to, rounded only where printed: rounded up, it read as unmet
         return row
 
     ours = [s for s in systems if s.startswith("capcli-")]
