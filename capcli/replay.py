@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from capcli import stopping
 from capcli.errors import UserError
 
 FORMATS = (".png", ".gif")
@@ -85,20 +86,24 @@ def replay_episode(run_dir: Path, split: str, episode: int, out: Path) -> Path:
         raise UserError(f"{path}: episode {episode}'s per-step records are not what capcli writes "
                         f"({type(err).__name__}: {err}); re-run the evaluation with --force") from None
     title = _title(meta, summary)
+    tmp: Path | None = None
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=out.suffix, dir=out.parent)
-        os.close(fd)
-    except OSError as err:
-        raise UserError(f"cannot write {out}: {err.strerror or err} (in {err.filename or out.parent}); choose "
-                        "another --out") from None
-    try:
-        draw(meta.get("env", ""), meta.get("world"), frames, title, Path(tmp), animate=out.suffix.lower() == ".gif")
-        publish(Path(tmp), out)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with stopping.postponed():  # a Ctrl-C inside mkstemp must not leave a file without a name
+                fd, name = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=out.suffix, dir=out.parent)
+                os.close(fd)
+                tmp = Path(name)
+        except OSError as err:
+            raise UserError(f"cannot write {out}: {err.strerror or err} (in {err.filename or out.parent}); choose "
+                            "another --out") from None
+        draw(meta.get("env", ""), meta.get("world"), frames, title, tmp, animate=out.suffix.lower() == ".gif")
+        publish(tmp, out)
     except OSError as err:
         raise UserError(f"cannot write {out}: {err.strerror or err}; choose another --out") from None
     finally:
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
     return out
 
 

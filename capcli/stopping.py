@@ -136,6 +136,22 @@ def raising() -> Iterator[None]:
 
 
 @contextmanager
+def postponed() -> Iterator[None]:
+    """Inside: a stop signal is only recorded, and is raised as ``Terminated`` when the block ends (where the
+    process raises on signals at all). For the lines that create a temporary file and keep its name: a signal
+    between the two, even one landing inside ``tempfile.mkstemp``, would leave a file nobody removes."""
+    global _deferred
+    before = len(_signals)
+    _deferred += 1
+    try:
+        yield
+    finally:
+        _deferred -= 1
+    if _deferred == 0 and len(_signals) > before:
+        raise Terminated(how(_signals[-1]), 128 + _signals[-1])
+
+
+@contextmanager
 def deferred(write: Path | None = None, watch: Path | None = None, parent: int | None = None,
              keep: bool = False) -> Iterator[None]:
     """Inside: SIGTERM or Ctrl-C sets ``requested()`` (and writes ``write``); a second one raises ``Terminated``.

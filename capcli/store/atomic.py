@@ -14,6 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
+from capcli import stopping
+
 
 def publish(tmp: str | Path, path: str | Path) -> None:
     """Give a finished temporary file (mkstemp makes it 0600) the usual permissions and its final name."""
@@ -79,6 +81,14 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def open_temp(path: Path, mode: str = "wb") -> tuple[IO[Any], Path]:
+    """A new temporary sibling of ``path``, open, and its name. Call it inside ``stopping.postponed()`` and
+    keep both before the block ends: a stop signal landing inside ``mkstemp`` would otherwise leave a file
+    whose name nobody has."""
+    fd, name = tempfile.mkstemp(prefix=temp_prefix(path), suffix=".tmp", dir=path.parent)
+    return os.fdopen(fd, mode), Path(name)
+
+
 @contextmanager
 def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary sibling of ``path``; on clean exit it replaces ``path``, on error it is removed.
@@ -86,18 +96,20 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(path)
-    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=".tmp", dir=path.parent)
+    tmp, f = None, None
     try:
-        with os.fdopen(fd, mode) as f:
+        with stopping.postponed():
+            f, tmp = open_temp(path, mode)
+        with f:
             yield f
             f.flush()
             os.fsync(f.fileno())
         publish(tmp, path)
     except BaseException as err:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+        if f is not None:
+            f.close()
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         if isinstance(err, OSError) and not err.filename:  # a full disk's ENOSPC at flush or fsync names no file
             raise OSError(err.errno, err.strerror, str(path)) from err
         raise

@@ -276,3 +276,59 @@ def test_ctrl_c_during_report_is_exit_130_and_one_line(store, tmp_path):
     assert [line for line in err.splitlines() if "interrupted" in line] == [
         "interrupted; no report was written (the --out folder is as it was); run the same command again"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
+
+
+def _sigterm_inside(monkeypatch, module_function: str, after: bool = True) -> None:
+    """Make ``module_function`` deliver a real SIGTERM to this process as it returns (``after``) or as it
+    starts: the moment a signal is most likely to land when a sender waits for a temporary file to appear."""
+    import importlib
+    import os
+
+    from capcli import stopping
+
+    monkeypatch.setattr(stopping, "_signals", [])  # a process sees its first signal once; each test is one
+    module_name, name = module_function.rsplit(".", 1)
+    module = importlib.import_module(module_name)
+    real = getattr(module, name)
+
+    def with_signal(*args, **kwargs):
+        if not after:
+            os.kill(os.getpid(), signal.SIGTERM)
+        result = real(*args, **kwargs)
+        if after:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)  # the handler runs here, before the caller has the temporary file's name
+        return result
+
+    monkeypatch.setattr(module, name, with_signal)
+
+
+@pytest.mark.parametrize("landing", ["tempfile.mkstemp", "capcli.store.episodes.write.publish"])
+def test_a_sigterm_at_any_point_of_an_episode_file_leaves_no_temporary_file(tmp_path, monkeypatch, landing):
+    """CI once found a `.new-teams.mcap.<host>~<pid>.*.tmp` left by a SIGTERM sent as soon as the file
+    appeared: the signal landed between mkstemp and the writer keeping the name."""
+    from capcli import stopping
+    from capcli.store.episodes import EpisodeWriter, read_summaries
+
+    path = tmp_path / "eval" / "new-teams.mcap"
+    _sigterm_inside(monkeypatch, landing)
+    with stopping.raising(), pytest.raises(stopping.Terminated):
+        with EpisodeWriter(path, {"env": "hsn"}) as writer:
+            writer.write_batch([{"steps": 0}])
+    assert not list(path.parent.glob("*.tmp"))
+    if landing.endswith("publish"):  # a signal after the file was finished keeps it, whole
+        assert read_summaries(path) == [{"steps": 0, "episode_index": 0, "log_time_start": 0, "log_time_end": 0}]
+    else:
+        assert not path.exists()
+
+
+def test_a_sigterm_inside_mkstemp_leaves_no_temporary_file_of_an_atomic_write(tmp_path, monkeypatch):
+    from capcli import stopping
+    from capcli.store.atomic import atomic_write_bytes
+
+    target = tmp_path / "run.json"
+    target.write_bytes(b"old")
+    _sigterm_inside(monkeypatch, "tempfile.mkstemp")
+    with stopping.raising(), pytest.raises(stopping.Terminated):
+        atomic_write_bytes(target, b"new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"] and target.read_bytes() == b"old"

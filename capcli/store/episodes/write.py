@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
-from capcli import __version__
-from capcli.store.atomic import publish, remove_stale_temps, temp_prefix
+from capcli import __version__, stopping
+from capcli.store.atomic import open_temp, publish, remove_stale_temps
 from capcli.store.episodes.format import (
     CHUNK_SIZE,
     EPISODE_SCHEMA,
@@ -57,27 +56,30 @@ class EpisodeWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_temps(self.path)  # a killed writer's leftovers, never a live one's
-        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(self.path), suffix=".tmp", dir=self.path.parent)
-        self._tmp = Path(tmp)
-        self._file = os.fdopen(fd, "wb")
-        self._closed = False
-        try:
-            self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
-            self._writer.start(profile="", library=f"capcli/{__version__}")
-            self._writer.add_metadata(METADATA_NAME, metadata_strings(metadata))
-        except BaseException:
-            self.abort()
-            raise
         self.world = metadata.get("world")
         self.env = str(metadata.get("env", ""))
         self.step_ns = int(round(step_seconds * 1e9))
         self.num_episodes = 0
         self._clock = 0
-        self._channels = {
-            EPISODE_TOPIC: self._json_channel(EPISODE_TOPIC, EPISODE_SCHEMA),
-            STATE_TOPIC: self._json_channel(STATE_TOPIC, STATE_SCHEMA),
-        }
         self._scene_channel: int | None = None
+        self._file: IO[bytes] | None = None
+        self._tmp: Path | None = None
+        self._closed = False
+        # Everything from creating the file on is undone by abort: a SIGTERM raised at any point of it (ours
+        # raise ``Terminated`` where the process is) must not leave a temporary file behind.
+        try:
+            with stopping.postponed():
+                self._file, self._tmp = open_temp(self.path)
+            self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library=f"capcli/{__version__}")
+            self._writer.add_metadata(METADATA_NAME, metadata_strings(metadata))
+            self._channels = {
+                EPISODE_TOPIC: self._json_channel(EPISODE_TOPIC, EPISODE_SCHEMA),
+                STATE_TOPIC: self._json_channel(STATE_TOPIC, STATE_SCHEMA),
+            }
+        except BaseException:
+            self.abort()
+            raise
 
     def _json_channel(self, topic: str, schema: dict[str, Any]) -> int:
         schema_id = self._writer.register_schema(schema["title"], "jsonschema", encode_json(schema).encode())
@@ -156,23 +158,31 @@ class EpisodeWriter:
         """Finish the file (summary, indexes), fsync it and move it to its final name."""
         if self._closed:
             return
-        self._writer.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        publish(self._tmp, self.path)
-        self._closed = True
+        assert self._file is not None and self._tmp is not None
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            with stopping.postponed():  # published means finished: the name and the flag change together
+                publish(self._tmp, self.path)
+                self._closed = True
+        except BaseException:
+            self.abort()
+            raise
 
     def abort(self) -> None:
         if self._closed:
             return
         self._closed = True
         try:
-            self._file.close()  # flushes: on a full disk this raises, and the file must still go
+            if self._file is not None:
+                self._file.close()  # flushes: on a full disk this raises, and the file must still go
         except OSError:
             pass
         finally:
-            self._tmp.unlink(missing_ok=True)
+            if self._tmp is not None:
+                self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> EpisodeWriter:
         return self
