@@ -70,14 +70,16 @@ def test_a_gnn_hears_fewer_teammates_and_an_mlp_does_not_care(store):
 
 def test_compare_shows_each_radius_beside_its_split_and_the_plain_report_says_where_they_are(store, tmp_path):
     out = tmp_path / "compare"
-    result = cli("report", "--store", str(store), "--compare", "env.comm_radius", "--out", str(out))
+    result = cli("report", "--store", str(store), "--compare", "env.comm_radius", "--out", str(out), "--format", "svg")
     assert result.exit_code == 0, result.output
     summary = pd.read_csv(out / "summary.csv", keep_default_na=False)
     assert {"new-teams", "new-teams@comm_radius=0.01", "new-teams@comm_radius=full"} <= set(summary["split"])
     assert set(summary["env.comm_radius"].astype(str)) == {"0.6", "null"}
     text = (out / "REPORT.md").read_text()
     assert "new teams, evaluated at comm radius 0.01 m" in text
-    assert (out / "hsn_comm_radius.png").is_file()
+    # --format svg alone: the radius figure is an SVG, and REPORT.md shows that file (it once named a .png)
+    assert (out / "hsn_comm_radius.svg").is_file() and not list(out.glob("*.png"))
+    assert "(hsn_comm_radius.svg)" in text
 
     # the plain report is the paper's: the variants are left out, and it says how to see them
     plain = tmp_path / "plain"

@@ -271,6 +271,13 @@ def test_a_study_searched_with_optuna_2_10_is_upgraded_once_and_resumed(tmp_path
     text = "\n".join(render_search(search, tmp_path))
     assert not unreadable and "## Search `hsn.ca_mlp.be22b8a8`" in text and "3 complete" in text
     assert "loguniform [0.0001, 0.01]" in text and (tmp_path / "search_hsn.ca_mlp.be22b8a8.png").stat().st_size > 5_000
+    # and in the formats `report --format` asks for (it was always a 120-dpi PNG)
+    from capcli.report import figures_base
+
+    with figures_base.output(("pdf", "svg")):
+        text = "\n".join(render_search(search, tmp_path / "vector"))
+    assert (tmp_path / "vector" / "search_hsn.ca_mlp.be22b8a8.pdf").read_bytes().startswith(b"%PDF")
+    assert "(search_hsn.ca_mlp.be22b8a8.svg)" in text and "(search_hsn.ca_mlp.be22b8a8.pdf)" in text
 
 
 def test_a_storage_the_user_named_is_not_upgraded_behind_their_back(tmp_path):

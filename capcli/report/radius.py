@@ -72,7 +72,7 @@ def radius_figures(points: pd.DataFrame, order: tuple[str, ...], out: Path) -> l
                 ax.grid(alpha=0.3)
         path = out / f"{env}_comm_radius.png"
         title = f"{env_title(env)}: score against the communication radius"
-        _finish(fig, groups, path, title, ncol=2)
+        path = _finish(fig, groups, path, title, ncol=2)  # the file --format shows first (a .pdf for pdf alone)
         figs.append(Figure(path, title, "Mean over seeds (each seed averaged over team sizes), band: the seeds' "
                            "range. Each group's own split sits at its training radius; `full` is all pairs."))
     return figs

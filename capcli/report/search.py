@@ -9,14 +9,13 @@ and since Optuna 4 also says ``log`` and ``step``; summaries of either age read 
 
 from __future__ import annotations
 
-import io
 import json
 import math
 from pathlib import Path
 from typing import Any
 
+from capcli.report import figures_base
 from capcli.report.tables import markdown_table
-from capcli.store.atomic import atomic_write_bytes
 
 SEARCH_DIR = "search"  # as orchestration.search names it (the report may not import orchestration)
 
@@ -62,10 +61,10 @@ def render_search(search: dict[str, Any], out: Path) -> list[str]:
              t.get("run", ""), t.get("error", "")[:80]] for t in trials]
     lines += [markdown_table(["trial", "state", *keys, search["objective"], "run", "error"], rows), ""]
     if any(t["value"] is not None for t in trials):
-        path = out / f"search_{search['study']}.png"
-        draw(search, path)
-        lines += [f"![objective against each searched key]({path.name})", "",
-                  f"Each point a complete trial; the best ringed. {search['objective']} against each searched key.", ""]
+        shown = draw(search, out / f"search_{search['study']}.png")
+        lines += [f"![objective against each searched key]({shown.name})", "",
+                  f"Each point a complete trial; the best ringed. {search['objective']} against each searched key."
+                  + figures_base.other_files(shown), ""]
     return lines
 
 
@@ -76,8 +75,9 @@ def _space(spec: dict[str, Any]) -> str:
     return f"{kind.replace('Distribution', '').lower()} [{spec.get('low')}, {spec.get('high')}]"
 
 
-def draw(search: dict[str, Any], path: Path) -> None:
-    """The objective against each searched key, one panel per key (log axis for a log distribution)."""
+def draw(search: dict[str, Any], path: Path) -> Path:
+    """The objective against each searched key, one panel per key (log axis for a log distribution), in the
+    formats of ``report --format``; returns the file REPORT.md shows."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,7 +113,4 @@ def draw(search: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle(f"Search {search['study']}: {len(done)} complete trials", fontsize=11)
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=120)
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    return figures_base.save(fig, path)
