@@ -2,7 +2,7 @@
 
 rich draws live bars only on a terminal; elsewhere (CI, pipes, Slurm, CliRunner) callers print
 plain lines. Every closing table of ``capcli train``, ``evaluate`` and ``runs`` goes through
-``print_table``.
+``print_table``: rich's box on a terminal, plain columns elsewhere.
 """
 
 from __future__ import annotations
@@ -32,15 +32,27 @@ def fmt(value: Any, spec: str = ".3f") -> str:
 
 def print_table(title: str, columns: Sequence[str], rows: Sequence[Sequence[str]], min_width: int = 120,
                 console: Console | None = None) -> Console:
-    """A rich table on stdout (at least ``min_width`` wide, so paths are not folded early)."""
+    """A rich table on a terminal (at least ``min_width`` wide, so paths are not folded early); through a pipe
+    or into a file (``capcli train | tee log``, Slurm's output), ``plain_table``'s columns."""
+    console = console or Console(width=max(min_width, Console().width))
+    if not console.is_terminal:
+        console.file.write(plain_table(title, columns, rows) + "\n")
+        return console
     table = Table(title=title)
     for column in columns:
         table.add_column(column, overflow="fold")
     for row in rows:
         table.add_row(*row)
-    console = console or Console(width=max(min_width, Console().width))
     console.print(table)
     return console
+
+
+def plain_table(title: str, columns: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """The title, then columns padded to their widest cell and two spaces apart: no box characters, nothing
+    folded, so ``grep`` and ``awk`` read it."""
+    widths = [max([len(c), *(len(row[i]) for row in rows)]) for i, c in enumerate(columns)]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in [columns, *rows]]
+    return "\n".join([title, *lines])
 
 
 def duration(seconds: float) -> str:

@@ -105,6 +105,7 @@ def test_runs_json_is_one_object_per_run(trained):
                                                                                          "done")
     assert isinstance(row["steps"], int) and row["steps"] > 0 and isinstance(row["return"], float)
     assert row["path"] == str(trained / "smoke" / "hsn" / "ca_mlp" / "seed_0")
+    assert row["plugins"] is None  # capcli's own env and arch (a plugin run's: tests/test_plugin_code.py)
 
 
 

@@ -127,6 +127,9 @@ def test_runs_and_the_report_show_the_plugin_code_and_say_when_it_is_pooled(copy
     store, conf = copy
     listed = runner.invoke(app, ["runs", "--store", str(store)])
     assert listed.exit_code == 0 and "plugin code_arch (code_mod) 0.1.0, source " in listed.output
+    as_json = runner.invoke(app, ["runs", "--store", str(store), "--json"]).output
+    (row,) = [json.loads(line) for line in as_json.splitlines()]
+    assert row["plugins"]["archs"]["version"] == "0.1.0" and len(row["plugins"]["archs"]["source_sha256"]) == 64
     write_plugin(conf, "0.2.0")
     second = capcli("train", *TINY, "seed=1", "--config-dir", str(conf), "--store", str(store))
     assert second.returncode == 0, second.stderr

@@ -26,6 +26,11 @@ def train(store: Path, *overrides: str, force: bool = False):
     return runner.invoke(app, args)
 
 
+def _statuses(output: str) -> list[str]:
+    """The status column of a piped closing table's rows (plain columns: run, status, steps, ...), sorted."""
+    return sorted(line.split()[1] for line in output.splitlines() if line.startswith("smoke/"))
+
+
 def actor_weights(run: RunDir) -> dict[str, torch.Tensor]:
     return torch.load(run.final_checkpoint, weights_only=True)["actor"]
 
@@ -66,7 +71,9 @@ def test_sweep_creates_every_combination_and_rerun_skips(store):
     earlier = set((store / ".hydra").iterdir())
     again = train(store, "env=hsn,hmt", "arch=ca_mlp,id_gnn")
     assert again.exit_code == 0, again.output
-    assert again.output.count("│ skipped") == 4
+    # through a pipe the closing table is plain columns: run, status, ...
+    assert _statuses(again.output) == ["skipped"] * 4
+    assert not set("│┃━─┏┗╇┡└┘") & set(again.output), again.output
     # decided before the launcher: the re-run's Hydra folder holds no job (no job folder, no result.json)
     (latest,) = set((store / ".hydra").iterdir()) - earlier
     assert not list(latest.glob("**/result.json")) and not list(latest.glob("**/.hydra"))
@@ -236,7 +243,8 @@ def test_concurrent_trains_on_one_run_do_not_corrupt_it(tmp_path):
     torch.load(run.final_checkpoint, weights_only=True)
     joined = "\n".join(outputs)
     # either the second waited its turn and skipped the finished run, or it was refused by the lock
-    assert ("being trained by" in joined and codes == [0, 1]) or (joined.count("│ skipped") == 1 and codes == [0, 0])
+    waited = _statuses(joined) == ["done", "skipped"] and codes == [0, 0]
+    assert ("being trained by" in joined and codes == [0, 1]) or waited
 
 
 @pytest.mark.slow

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +51,8 @@ def print_runs(store: Path, as_json: bool = False) -> None:
                 steps = 0
         records.append({"experiment": run.experiment, "env": run.env, "arch": run.arch, "setting": run.setting or None,
                         "seed": run.seed, "status": status, "steps": steps, "return": _number(record.get("return")),
-                        "updated": record.get("updated"), "note": str(note) or None, "path": str(run.path)})
+                        "updated": record.get("updated"), "note": str(note) or None, "path": str(run.path),
+                        "plugins": record.get("plugins") or None})  # a plugin run's module, version, source digest
         rows.append((run.experiment, run.env, run.arch, run.setting or "-", str(run.seed), status, f"{steps:,}",
                      fmt(record.get("return")), str(record.get("updated", "-")), str(note)[:200]))
     columns: tuple[str, ...] = ("experiment", "env", "arch", "setting", "seed", "status", "steps", "last return",
@@ -61,12 +61,8 @@ def print_runs(store: Path, as_json: bool = False) -> None:
         columns, rows = columns[:3] + columns[4:], [row[:3] + row[4:] for row in rows]
     if as_json:
         print("\n".join(json.dumps(r) for r in records))
-    elif sys.stdout.isatty():
+    else:  # through a pipe, columns a script can split on whitespace
         print_table(f"runs in {store}", columns, rows)
-    else:  # a pipe or a file: columns a script can split on whitespace, no box characters
-        widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]
-        lines = ["  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in [columns, *rows]]
-        print("\n".join([f"runs in {store}", *lines]))
 
 
 def _number(value: Any) -> float | None:
