@@ -43,6 +43,20 @@ def test_extend_continues_a_done_run_to_the_run_trained_to_that_budget(tmp_path)
     assert all(torch.equal(want[k], got[k]) for k in want)
     assert train(short, "algo.total_steps=2048", "--extend").exit_code == 0  # done at that budget: skipped
     assert json.loads(run.run_json_path.read_text())["steps"] == 2048
+    # TensorBoard's HParams tab: the extension's event file shows the budget it trains to (it once showed the
+    # old one, read from config.yaml before the extension's first checkpoint rewrote it)
+    assert sorted(_hparam_budget(p) for p in run.train_dir.glob("events.out.tfevents*")) == [1024, 2048]
+
+
+def _hparam_budget(events_file: Path) -> int:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import metadata, plugin_data_pb2
+
+    events = EventAccumulator(str(events_file))
+    events.Reload()
+    start = events.PluginTagToContent(metadata.PLUGIN_NAME)[metadata.SESSION_START_INFO_TAG]
+    return int(plugin_data_pb2.HParamsPluginData.FromString(start).session_start_info.hparams["algo.total_steps"]
+               .number_value)
 
 
 def test_extend_refuses_anything_but_a_larger_budget(tmp_path):

@@ -59,17 +59,18 @@ def _step(row: list[str], header: list[str]) -> float:
         return float("inf")
 
 
-def _tensorboard(folder: Path, resume_step: int | None) -> TensorBoardOutputFormat:
+def _tensorboard(folder: Path, resume_step: int | None, current: dict[str, Any] | None) -> TensorBoardOutputFormat:
     """SB3's TensorBoard writer; on resume its events after ``resume_step`` (logged before a crash and about to
-    be logged again) are purged, so TensorBoard holds each step once."""
+    be logged again) are purged, so TensorBoard holds each step once. The HParams tab shows ``current`` (the
+    config the run trains with now), else the stored config.yaml, and only for a run whose folder has one."""
     from torch.utils.tensorboard import SummaryWriter
 
     tb = TensorBoardOutputFormat.__new__(TensorBoardOutputFormat)
     tb.writer = SummaryWriter(log_dir=str(folder), purge_step=None if resume_step is None else resume_step + 1)
     tb._is_closed = False
     config = run_config(folder.parent / "config.yaml")
-    if config:
-        write_hparams(tb.writer, config)
+    if config:  # an extension rewrites config.yaml with its first checkpoint; its budget is already ``current``'s
+        write_hparams(tb.writer, current or config)
     return tb
 
 
@@ -120,8 +121,9 @@ def write_hparams(writer: Any, config: dict[str, Any]) -> None:
         file_writer.add_summary(summary)
 
 
-def make_logger(folder: Path, stdout: bool, resume_step: int | None) -> Logger:
-    """SB3 logger writing ``progress.csv`` and TensorBoard events into ``folder`` (+ stdout).
+def make_logger(folder: Path, stdout: bool, resume_step: int | None, config: dict[str, Any] | None = None) -> Logger:
+    """SB3 logger writing ``progress.csv`` and TensorBoard events into ``folder`` (+ stdout); ``config``: the
+    run's config as it trains now, for TensorBoard's HParams tab.
 
     SB3's CSV writer truncates its file on open, so on resume the kept rows are written back
     and the writer is told its columns.
@@ -134,7 +136,7 @@ def make_logger(folder: Path, stdout: bool, resume_step: int | None) -> Logger:
         csv_format.file.write(kept)
         csv_format.file.flush()
         csv_format.keys = list(header)
-    formats = [csv_format, _tensorboard(folder, resume_step)]
+    formats = [csv_format, _tensorboard(folder, resume_step, config)]
     if stdout:
         formats.insert(0, HumanOutputFormat(sys.stdout))
     return Logger(folder=str(folder), output_formats=formats)

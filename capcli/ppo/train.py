@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import Any
 
 import torch
@@ -175,7 +175,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: Callable[[dict[str, Any]]
         obs, steps, updates = ckpt.restore(ckpt.load(run.latest_checkpoint, device), parts, cfg, stats)
     else:
         obs, steps, updates = env.reset(parts.resampler.team), 0, 0
-    logger = make_logger(run.train_dir, algo.log_stdout, resume_step=steps if resumed else None)
+    logger = make_logger(run.train_dir, algo.log_stdout, resume_step=steps if resumed else None, config=asdict(cfg))
     buf = Rollout.allocate(algo.num_steps, algo.num_envs, cfg.env.team_size, env.obs_dim, env.cap_dim, device)
     steps_per_update = algo.num_steps * algo.num_envs
     session_steps, session_start = 0, time.perf_counter()
